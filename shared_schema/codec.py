@@ -215,7 +215,18 @@ def _enc(spec: _Spec, value: Any, path: str) -> Any:
 def _enc_fields(cls: type[Message], obj: Any, path: str) -> dict[str, Any]:
     if not isinstance(obj, cls):
         raise SchemaError(f"{path}: expected {cls.__name__}, got {type(obj).__name__}")
-    return {name: _enc(spec, getattr(obj, name), f"{path}.{name}") for name, spec in cls._SPEC}
+    out = {}
+    for name, spec in cls._SPEC:
+        value = getattr(obj, name)
+        if value is None or spec.kind in ("array", "msg", "list", "dict"):
+            out[name] = _enc(spec, value, f"{path}.{name}")
+        else:
+            out[name] = _SCALAR[spec.kind](value)
+    return out
+
+
+_SCALAR = {"float": float, "int": int, "bool": bool, "str": str,
+           "bytes": lambda v: v if isinstance(v, (bytes, memoryview)) else bytes(v)}
 
 
 def encode(msg: Message) -> bytes:
@@ -233,112 +244,157 @@ def encode(msg: Message) -> bytes:
 # ---- decoding -------------------------------------------------------------------------------
 
 
-def _dec(spec: _Spec, v: Any, path: str, dims: dict[str, int]) -> Any:
+class _At(SchemaError):
+    """A field error on its way up; each level prepends its name, the top raises SchemaError."""
+
+    def __init__(self, path: str, what: str) -> None:
+        super().__init__(f"{path}: {what}")
+        self.path, self.what = path, what
+
+
+def _fail(what: str) -> _At:
+    return _At("", what)
+
+
+def _wrap(e: _At, name: str) -> _At:
+    return _At(f"{name}{'.' if e.path and not e.path.startswith('[') else ''}{e.path}", e.what)
+
+
+def _dec(spec: _Spec, v: Any, dims: dict[str, int]) -> Any:
+    # Paths are only built on error (exceptions carry them up), keeping the good path cheap.
     if v is None:
         if spec.optional:
             return None
-        raise SchemaError(f"{path}: required field is null")
+        raise _fail("required field is null")
     k = spec.kind
     if k == "int":
         if type(v) is not int:
-            raise SchemaError(f"{path}: expected int, got {type(v).__name__}")
+            raise _fail(f"expected int, got {type(v).__name__}")
         if not INT64_MIN <= v <= INT64_MAX:
-            raise SchemaError(f"{path}: int out of int64 range")
+            raise _fail("int out of int64 range")
         return v
     if k == "float":
         if type(v) is int:
             v = float(v)
         if type(v) is not float:
-            raise SchemaError(f"{path}: expected float, got {type(v).__name__}")
+            raise _fail(f"expected float, got {type(v).__name__}")
         if spec.finite and not math.isfinite(v):
-            raise SchemaError(f"{path}: non-finite value {v}")
+            raise _fail(f"non-finite value {v}")
         return v
     if k == "bool":
         if type(v) is not bool:
-            raise SchemaError(f"{path}: expected bool, got {type(v).__name__}")
+            raise _fail(f"expected bool, got {type(v).__name__}")
         return v
     if k == "str":
         if type(v) is not str:
-            raise SchemaError(f"{path}: expected str, got {type(v).__name__}")
+            raise _fail(f"expected str, got {type(v).__name__}")
         if spec.one_of is not None and v not in spec.one_of:
-            raise SchemaError(f"{path}: {v!r} is not one of {spec.one_of}")
+            raise _fail(f"{v!r} is not one of {spec.one_of}")
         return v
     if k == "bytes":
         if type(v) is not bytes:
-            raise SchemaError(f"{path}: expected bytes, got {type(v).__name__}")
+            raise _fail(f"expected bytes, got {type(v).__name__}")
         return v
     if k == "array":
-        return _dec_array(spec.arr, v, path, dims)
+        return _dec_array(spec.arr, v, dims)
     if k == "msg":
-        return _dec_fields(spec.msg, v, path)
+        return _dec_fields(spec.msg, v)
     if k == "list":
         if type(v) is not list:
-            raise SchemaError(f"{path}: expected list, got {type(v).__name__}")
-        return [_dec(spec.item, x, f"{path}[{i}]", {}) for i, x in enumerate(v)]
+            raise _fail(f"expected list, got {type(v).__name__}")
+        out = []
+        for i, x in enumerate(v):
+            try:
+                out.append(_dec(spec.item, x, {}))
+            except _At as e:
+                raise _wrap(e, f"[{i}]") from None
+        return out
     if k == "dict":
         if type(v) is not dict:
-            raise SchemaError(f"{path}: expected map, got {type(v).__name__}")
+            raise _fail(f"expected map, got {type(v).__name__}")
         out = {}
         for key, x in v.items():
             if type(key) is not str:
-                raise SchemaError(f"{path}: map key {key!r} is not a string")
-            out[key] = _dec(spec.item, x, f"{path}.{key}", {})
+                raise _fail(f"map key {key!r} is not a string")
+            try:
+                out[key] = _dec(spec.item, x, {})
+            except _At as e:
+                raise _wrap(e, key) from None
         return out
-    raise SchemaError(f"{path}: unsupported kind {k}")  # pragma: no cover
+    raise _fail(f"unsupported kind {k}")  # pragma: no cover
 
 
-def _dec_array(a: Arr, v: Any, path: str, dims: dict[str, int]) -> np.ndarray:
-    if type(v) is not dict or set(v) != {"dtype", "shape", "data"}:
-        raise SchemaError(f"{path}: expected an array map with dtype, shape, data")
-    dtype, shape, data = v["dtype"], v["shape"], v["data"]
+_DTYPES = {name: np.dtype(name) for name in ALLOWED_DTYPES}
+
+
+def _dec_array(a: Arr, v: Any, dims: dict[str, int]) -> np.ndarray:
+    if type(v) is not dict or len(v) != 3:
+        raise _fail("expected an array map with dtype, shape, data")
+    try:
+        dtype, shape, data = v["dtype"], v["shape"], v["data"]
+    except KeyError:
+        raise _fail("expected an array map with dtype, shape, data") from None
     if dtype != a.dtype:
-        raise SchemaError(f"{path}: dtype {dtype!r}, expected {a.dtype!r}")
-    if type(shape) is not list or not all(type(s) is int and s >= 0 for s in shape):
-        raise SchemaError(f"{path}: bad shape {shape!r}")
-    if len(shape) != len(a.shape):
-        raise SchemaError(f"{path}: shape {shape} has {len(shape)} dims, expected {len(a.shape)}")
+        raise _fail(f"dtype {dtype!r}, expected {a.dtype!r}")
+    if type(shape) is not list or len(shape) != len(a.shape):
+        raise _fail(f"shape {shape!r}, expected {len(a.shape)} dims")
+    n = 1
     for i, (got, want) in enumerate(zip(shape, a.shape)):
-        if isinstance(want, int) and got != want:
-            raise SchemaError(f"{path}: shape {shape}, dim {i} must be {want}")
-        if isinstance(want, str):
-            if dims.setdefault(want, got) != got:
-                raise SchemaError(f"{path}: shape {shape}, dim {i} ({want}) must be {dims[want]}")
+        if type(got) is not int or got < 0:
+            raise _fail(f"bad shape {shape!r}")
+        if want is not None:
+            if type(want) is int:
+                if got != want:
+                    raise _fail(f"shape {shape}, dim {i} must be {want}")
+            elif dims.setdefault(want, got) != got:
+                raise _fail(f"shape {shape}, dim {i} ({want}) must be {dims[want]}")
+        n *= got
     if type(data) is not bytes:
-        raise SchemaError(f"{path}: array data must be bytes")
-    dt = np.dtype(dtype)
-    n = math.prod(shape)
+        raise _fail("array data must be bytes")
+    dt = _DTYPES[dtype]
     if len(data) != n * dt.itemsize:
-        raise SchemaError(f"{path}: {len(data)} bytes for shape {shape} of {dtype}")
+        raise _fail(f"{len(data)} bytes for shape {shape} of {dtype}")
     arr = np.frombuffer(data, dtype=dt).reshape(shape)
-    if a.finite and dt.kind == "f" and n and not np.isfinite(arr).all():
-        raise SchemaError(f"{path}: non-finite values")
-    if dt.kind == "b" and n and np.frombuffer(data, dtype=np.uint8).max() > 1:
-        raise SchemaError(f"{path}: bool array holds values other than 0 and 1")
+    if n and dt.kind == "f" and a.finite:
+        if n <= 16:
+            if not all(map(math.isfinite, arr.ravel().tolist())):
+                raise _fail("non-finite values")
+        elif not np.isfinite(arr).all():
+            raise _fail("non-finite values")
+    elif n and dt.kind == "b" and np.frombuffer(data, dtype=np.uint8).max() > 1:
+        raise _fail("bool array holds values other than 0 and 1")
     return arr
 
 
-def _dec_fields(cls: type[Message], v: Any, path: str, skip: tuple[str, ...] = ()) -> Message:
+def _dec_fields(cls: type[Message], v: Any, skip: int = 0) -> Message:
     if type(v) is not dict:
-        raise SchemaError(f"{path}: expected map, got {type(v).__name__}")
-    names = {n for n, _ in cls._SPEC}
-    extra = set(v) - names - set(skip)
-    if extra:
-        raise SchemaError(f"{path}: unknown field(s) {sorted(map(str, extra))}")
+        raise _fail(f"expected map, got {type(v).__name__}")
+    spec = cls._SPEC
+    if len(v) != len(spec) + skip:
+        names = {n for n, _ in spec}
+        extra = set(v) - names - ({"_t", "_v"} if skip else set())
+        if extra:
+            raise _fail(f"unknown field(s) {sorted(map(str, extra))}")
     dims: dict[str, int] = {}
     kwargs = {}
-    for name, spec in cls._SPEC:
-        if name not in v:
-            raise SchemaError(f"{path}.{name}: missing field")
-        kwargs[name] = _dec(spec, v[name], f"{path}.{name}", dims)
+    for name, fspec in spec:
+        try:
+            val = v[name]
+        except KeyError:
+            raise _At(name, "missing field") from None
+        try:
+            kwargs[name] = _dec(fspec, val, dims)
+        except _At as e:
+            raise _wrap(e, name) from None
     obj = cls(**kwargs)
     check = getattr(obj, "validate", None)
     if check is not None:
         try:
             check()
-        except SchemaError:
+        except _At:
             raise
-        except Exception as e:  # validate() is our own code; keep the contract anyway
-            raise SchemaError(f"{path}: {e}") from e
+        except SchemaError as e:  # validate() names its own field
+            raise _fail(str(e)) from None
     return obj
 
 
@@ -384,8 +440,10 @@ def decode_as(cls: type[M], data: bytes | bytearray | memoryview) -> M:
 def _dec_fields_safe(cls: type[M], obj: dict[str, Any]) -> M:
     # The contract is SchemaError only; anything else from our own code is wrapped.
     try:
-        return _dec_fields(cls, obj, cls.TYPE, skip=("_t", "_v"))  # type: ignore[return-value]
-    except SchemaError:
-        raise
+        return _dec_fields(cls, obj, skip=2)  # type: ignore[return-value]
+    except _At as e:
+        raise SchemaError(f"{cls.TYPE}{'.' if e.path and not e.path.startswith('[') else ''}{e.path}: {e.what}") from None
+    except SchemaError as e:
+        raise SchemaError(f"{cls.TYPE}: {e}") from None
     except Exception as e:
         raise SchemaError(f"{cls.TYPE}: {type(e).__name__}: {e}") from e
