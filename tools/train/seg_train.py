@@ -276,8 +276,8 @@ def iou_from_confusion(cm: np.ndarray) -> dict[str, Any]:
     return {
         "miou": float(np.nanmean(iou)) if np.isfinite(iou).any() else 0.0,
         "pixel_accuracy": float(tp.sum() / total) if total else 0.0,
-        "iou": {CLASS_NAMES[i]: (None if np.isnan(v) else round(float(v), 5)) for i, v in enumerate(iou)},
-        "gt_pixel_fraction": {CLASS_NAMES[i]: round(float(v), 5) for i, v in enumerate(cm.sum(1) / max(total, 1))},
+        "iou": {CLASS_NAMES[i]: (None if np.isnan(v) else float(v)) for i, v in enumerate(iou)},
+        "gt_pixel_fraction": {CLASS_NAMES[i]: float(v) for i, v in enumerate(cm.sum(1) / max(total, 1))},
     }
 
 
@@ -447,15 +447,16 @@ def train(cfg: Config, out_dir: Path, resume: Path | None = None, max_iters: int
             for g in opt.param_groups:
                 g["lr"] = lr_at(it, total, tc)
             loss = criterion(model(x), y)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"loss is {float(loss)} at iteration {it}; lower train.lr")
+            loss_value = float(loss.detach())
+            if not math.isfinite(loss_value):
+                raise FloatingPointError(f"loss is {loss_value} at iteration {it}; lower train.lr")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             it, pos = it + 1, pos + 1
-            loss_history.append(round(float(loss), 5))
+            loss_history.append(round(loss_value, 5))
             bar.update(1)
-            bar.set_postfix(loss=f"{float(loss):.3f}", lr=f"{opt.param_groups[0]['lr']:.2e}", epoch=epoch)
+            bar.set_postfix(loss=f"{loss_value:.3f}", lr=f"{opt.param_groups[0]['lr']:.2e}", epoch=epoch)
             if tc.checkpoint_every_iters and it % tc.checkpoint_every_iters == 0:
                 save_checkpoint(ckpt_dir / "last.pt", **state_dict(last_metrics))
             if it >= total:
