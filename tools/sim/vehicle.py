@@ -209,6 +209,7 @@ class ControllerGains:
     z_acc_max_m_s2: float = 6.0  # [MPC_ACC_UP_MAX / MPC_ACC_DOWN_MAX]
     yaw_p: float = 2.8  # [MC_YAW_P] 1/s, yaw error -> yaw rate
     integrator_limit_m_s2: float = 4.0
+    thr_xy_margin_frac: float = 0.3  # [MPC_THR_XY_MARG] horizontal thrust kept free of the vertical demand
 
 
 @dataclass(frozen=True)
@@ -526,11 +527,12 @@ class PositionController:
         # 3. Acceleration -> thrust vector with vertical priority, thrust and tilt limits.
         m, g0, t_max = p.mass_kg, p.gravity_m_s2, p.max_thrust_n
         t_min = p.min_air_thrust_frac * t_max
-        tz_des = m * (g0 + acc_sp[2])
-        tz = min(max(tz_des, t_min), t_max)
-        sat_z = tz != tz_des
         txy_des = m * acc_sp[:2]
         nxy = math.hypot(txy_des[0], txy_des[1])
+        margin = min(nxy, g.thr_xy_margin_frac * t_max)
+        tz_des = m * (g0 + acc_sp[2])
+        tz = min(max(tz_des, t_min), math.sqrt(t_max * t_max - margin * margin))
+        sat_z = tz != tz_des
         txy_max = min(tz * math.tan(g.tilt_max_rad), math.sqrt(max(t_max * t_max - tz * tz, 0.0)))
         sat_xy = nxy > txy_max
         txy = txy_des * (txy_max / nxy) if sat_xy else txy_des
