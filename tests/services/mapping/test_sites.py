@@ -1,0 +1,250 @@
+"""Landing-site search (services/mapping/sites.py) on synthetic clouds with 3 cm noise.
+
+Default config: candidate radius 0.7 m, max slope 8 deg, max sigma_z 5 cm, bumps over 10 cm,
+obstacle clearance 0.3 m in a 1.0 m descent cylinder, edge margin 0.7 m.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.mapping.sites import (
+    NO_SITE_ALL_REJECTED,
+    NO_SITE_EMPTY,
+    NO_SITE_NO_FINITE,
+    NO_SITE_NO_LANDABLE,
+    NO_SITE_UNLABELLED,
+    PASSED,
+    REASONS,
+    SiteSearchConfig,
+    evaluate_candidates,
+    search_sites,
+)
+from shared_schema.classes import GRASS, OBSTACLE, PAVED, VEGETATION, WATER
+
+NOISE_M = 0.03
+DENSITY = 150.0  # points per m^2
+
+
+def cloud(x0, x1, y0, y1, z_fn=None, label=PAVED, density=DENSITY, noise=NOISE_M, seed=0):
+    """Uniform random xy in a rectangle, z = z_fn(x, y) + gaussian noise; returns (pts, labels)."""
+    rng = np.random.default_rng(seed)
+    n = int((x1 - x0) * (y1 - y0) * density)
+    xy = np.c_[rng.uniform(x0, x1, n), rng.uniform(y0, y1, n)]
+    z = np.zeros(n) if z_fn is None else z_fn(xy[:, 0], xy[:, 1])
+    pts = np.c_[xy, z + rng.normal(0, noise, n)]
+    return pts, np.full(n, label, dtype=np.int64)
+
+
+def merge(*parts):
+    return np.concatenate([p for p, _ in parts]), np.concatenate([lab for _, lab in parts])
+
+
+def reason_at(pts, labels, xy, cls=PAVED, cfg=None):
+    ev = evaluate_candidates(pts, labels, cls, np.array([xy], dtype=float), cfg)
+    r = int(ev.reason[0])
+    return ("passed" if r == PASSED else REASONS[r]), ev
+
+
+def test_flat_disc_passes():
+    pts, lab = cloud(-3, 3, -3, 3, seed=1)
+    name, ev = reason_at(pts, lab, (0.0, 0.0))
+    assert name == "passed", f"flat paved rejected: {name}"
+    assert 0.005 < ev.sigma_z_m[0] < 0.045, f"sigma_z {ev.sigma_z_m[0]:.4f} m for 3 cm noise"
+    assert math.degrees(ev.alpha_rad[0]) < 2.0, f"slope {math.degrees(ev.alpha_rad[0]):.2f} deg on a level plane"
+    assert abs(ev.centre_xyz[0, 2]) < 0.02, f"site height {ev.centre_xyz[0, 2]:.3f} m, want 0"
+    res = search_sites(pts, lab)
+    assert res.best is not None and res.no_site is None, f"no site on a flat 6x6 m pad: {res.rejected}"
+    assert res.class_index == PAVED and res.best.class_name == "paved"
+    x, y, z = res.best.position_m
+    assert max(abs(x), abs(y)) <= 3 - 0.7 + 0.2, f"site {x:.2f},{y:.2f} too close to the pad edge"
+    assert res.best.edge_distance_m >= 0.7
+    assert np.isfinite(res.best.score) and res.best.score > 0
+    assert len(res.sites) > 1, "a 6x6 m pad holds several separated sites"
+    xy = np.array([s.position_m[:2] for s in res.sites])
+    d = np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1))[np.triu_indices(len(xy), 1)]
+    assert d.min() >= 0.7 - 1e-9, f"top-k sites only {d.min():.2f} m apart"
+    scores = [s.score for s in res.sites]
+    assert scores == sorted(scores, reverse=True)
+    assert res.rejected["near_edge"] > 0, "candidates on the pad border should fail near_edge"
+
+
+def test_slope_15_deg_fails_slope():
+    k = math.tan(math.radians(15))
+    pts, lab = cloud(-3, 3, -3, 3, lambda x, y: k * x, seed=2)
+    name, ev = reason_at(pts, lab, (0.0, 0.0))
+    assert name == "slope", f"15 deg slope failed for {name}"
+    assert abs(math.degrees(ev.alpha_rad[0]) - 15) < 1.5, f"slope measured {math.degrees(ev.alpha_rad[0]):.2f} deg"
+    res = search_sites(pts, lab)
+    assert res.best is None and res.no_site == NO_SITE_ALL_REJECTED
+    assert res.rejected["slope"] > 0.5 * res.n_candidates, f"rejections {res.rejected}"
+    # 5 deg is within the 8 deg limit.
+    k5 = math.tan(math.radians(5))
+    pts5, lab5 = cloud(-3, 3, -3, 3, lambda x, y: k5 * y, seed=3)
+    assert reason_at(pts5, lab5, (0.0, 0.0))[0] == "passed"
+
+
+def test_step_10cm_fails_unstable_and_25cm_fails_rough():
+    """A 10 cm step is within the plane tolerance that 3 cm noise needs (+-5 cm: one tilted
+    plane explains ~90% of the disc), so the geometric tests pass it; the gear model does
+    not: whatever the heading, feet stand on both levels and the vehicle rests tilted by
+    ~atan(0.1 / 0.55) ~ 10 deg, over the 8 deg limit. A 25 cm step is plainly rough."""
+    pts, lab = cloud(-3, 3, -3, 3, lambda x, y: np.where(x > 0, 0.10, 0.0), seed=4)
+    name, ev = reason_at(pts, lab, (0.0, 0.0))
+    assert name == "unstable", f"10 cm step failed for {name} (sigma {ev.sigma_z_m[0]:.3f}, inliers {ev.inlier_ratio[0]:.2f})"
+    cfg = SiteSearchConfig()
+    assert ev.torque_nm[0] > cfg.torque_limit_nm
+    for side in (-2.0, 2.0):
+        assert reason_at(pts, lab, (side, 0.0))[0] == "passed", f"flat side at x={side} rejected"
+    res = search_sites(pts, lab)
+    assert res.rejected["unstable"] > 0, f"rejections {res.rejected}"
+    # No site whose gear footprint (reach 0.51 m) straddles the step.
+    assert all(abs(s.position_m[0]) > cfg.gear.reach_m - 0.13 for s in res.sites), "a site across the step"
+    pts, lab = cloud(-3, 3, -3, 3, lambda x, y: np.where(x > 0, 0.25, 0.0), seed=4)
+    name, ev = reason_at(pts, lab, (0.0, 0.0))
+    assert name == "rough", f"25 cm step failed for {name} (sigma {ev.sigma_z_m[0]:.3f})"
+
+
+def test_rock_15cm_fails_rough():
+    def rock(x, y):
+        return np.where(np.hypot(x - 0.2, y + 0.1) < 0.2, 0.15, 0.0)
+
+    pts, lab = cloud(-3, 3, -3, 3, rock, seed=5)
+    name, ev = reason_at(pts, lab, (0.0, 0.0))
+    assert name == "rough", f"15 cm rock failed for {name} (sigma {ev.sigma_z_m[0]:.3f})"
+    assert reason_at(pts, lab, (2.0, 1.5))[0] == "passed", "flat ground beside the rock rejected"
+    res = search_sites(pts, lab)
+    assert res.rejected["rough"] > 0
+    for s in res.sites:
+        assert math.hypot(s.position_m[0] - 0.2, s.position_m[1] + 0.1) > 0.7 + 0.2, f"site on the rock {s.position_m}"
+
+
+def test_water_without_or_with_few_points_fails_too_few():
+    # A 2 m wide water channel through a paved area: no echoes at all ...
+    left = cloud(-4, -1, -3, 3, seed=6)
+    right = cloud(1, 4, -3, 3, seed=7)
+    pts, lab = merge(left, right)
+    name, _ = reason_at(pts, lab, (0.0, 0.0))
+    assert name == "too_few_points", f"empty water channel failed for {name}"
+    res = search_sites(pts, lab)
+    assert res.rejected["too_few_points"] + res.rejected["near_edge"] > 0
+    assert all(abs(s.position_m[0]) > 1 + 0.7 - 0.1 for s in res.sites), "a site over the water"
+    # ... or a few echoes the segmentation mislabelled as paved.
+    sparse = cloud(-1, 1, -3, 3, density=8.0, seed=8)
+    pts2, lab2 = merge(left, right, sparse)
+    name, ev = reason_at(pts2, lab2, (0.0, 0.0))
+    assert name == "too_few_points", f"sparse water failed for {name} (density {ev.density_per_m2[0]:.1f}/m^2)"
+    res2 = search_sites(pts2, lab2)
+    assert all(abs(s.position_m[0]) > 1 + 0.7 - 0.1 for s in res2.sites), "a site over sparse water"
+
+
+def test_priority_falls_through_to_grass():
+    k = math.tan(math.radians(15))
+    paved = cloud(-4, 0, -3, 3, lambda x, y: k * y, label=PAVED, seed=9)
+    grass = cloud(0, 4, -3, 3, label=GRASS, seed=10)
+    pts, lab = merge(paved, grass)
+    res = search_sites(pts, lab)
+    assert res.class_index == GRASS, f"chose {res.class_index}, paved rejections {res.rejected_per_class.get(PAVED)}"
+    assert res.classes_searched == [PAVED, GRASS]
+    assert res.rejected_per_class[PAVED]["slope"] > 0
+    assert all(s.position_m[0] > 0 for s in res.sites)
+    # With a flat paved area, paved wins although grass is available.
+    paved_flat = cloud(-4, 0, -3, 3, label=PAVED, seed=9)
+    res2 = search_sites(*merge(paved_flat, grass))
+    assert res2.class_index == PAVED and res2.classes_searched == [PAVED]
+
+
+def test_obstacle_above_site_rejects_it():
+    ground = cloud(-3, 3, -3, 3, seed=11)
+    # An overhanging branch 1.5 m up, 0.5 m from the centre: few points, so the cells stay
+    # paved by majority and only the descent-cylinder test can see it.
+    rng = np.random.default_rng(12)
+    branch = np.c_[rng.uniform(0.4, 0.6, 30), rng.uniform(-0.1, 0.1, 30), rng.uniform(1.4, 1.6, 30)]
+    pts = np.concatenate([ground[0], branch])
+    lab = np.concatenate([ground[1], np.full(30, VEGETATION)])
+    name, ev = reason_at(pts, lab, (0.0, 0.0))
+    assert name == "obstacle", f"branch over the site failed for {name}"
+    assert 1.3 < ev.obstacle_height_m[0] < 1.7, f"obstacle height {ev.obstacle_height_m[0]:.2f} m"
+    assert reason_at(*ground, (0.0, 0.0))[0] == "passed"
+    assert reason_at(pts, lab, (-2.0, 0.0))[0] == "passed", "a site 2.5 m from the branch rejected"
+    # A person standing on the pad (labelled paved by mistake) is an obstacle too.
+    person = np.c_[rng.uniform(-0.2, 0.2, 200), rng.uniform(0.3, 0.6, 200), rng.uniform(0, 1.7, 200)]
+    pts2 = np.concatenate([ground[0], person])
+    lab2 = np.concatenate([ground[1], np.full(200, PAVED)])
+    assert reason_at(pts2, lab2, (0.0, -0.2))[0] in ("obstacle", "rough"), "mislabelled person not rejected"
+
+
+def test_near_edge_rejected():
+    paved = cloud(-3, 0, -3, 3, label=PAVED, seed=13)
+    grass = cloud(0, 3, -3, 3, label=GRASS, seed=14)
+    pts, lab = merge(paved, grass)
+    name, ev = reason_at(pts, lab, (-0.4, 0.0))
+    assert name == "near_edge", f"site 0.4 m from the grass border failed for {name}"
+    assert ev.edge_distance_m[0] < 0.7
+    name, ev = reason_at(pts, lab, (-1.5, 0.0))
+    assert name == "passed", f"site 1.5 m inside the paved area rejected: {name}"
+    assert abs(ev.edge_distance_m[0] - 1.5) < 0.3, f"edge distance {ev.edge_distance_m[0]:.2f} m, want ~1.5"
+    # Unobserved space (the end of the map) is an edge too.
+    name, _ = reason_at(pts, lab, (-2.7, 0.0))
+    assert name == "near_edge", f"site 0.3 m from unobserved space failed for {name}"
+    # A non-landable object inside the region is an edge as well.
+    rng = np.random.default_rng(15)
+    crate = np.c_[rng.uniform(-1.7, -1.3, 100), rng.uniform(-0.2, 0.2, 100), rng.uniform(0, 0.2, 100)]
+    pts3 = np.concatenate([pts, crate])
+    lab3 = np.concatenate([lab, np.full(100, OBSTACLE)])
+    assert reason_at(pts3, lab3, (-1.5, 0.6))[0] == "near_edge"
+    # The other landable class ends the region only when configured so.
+    cfg = SiteSearchConfig(other_landable_is_edge=False)
+    assert reason_at(pts, lab, (-0.4, 0.0), cfg=cfg)[0] == "passed"
+
+
+def test_gear_heading_along_ridge_in_search():
+    ridge = lambda x, y: np.where(np.abs(y) < 0.05, 0.06, 0.0)  # noqa: E731
+    pts, lab = cloud(-2, 2, -2, 2, ridge, noise=0.01, density=400, seed=16)
+    name, ev = reason_at(pts, lab, (0.0, 0.0))
+    assert name == "passed", f"6 cm ridge site rejected: {name}"
+    assert round(math.degrees(ev.yaw_rad[0])) % 90 == 0, f"heading {math.degrees(ev.yaw_rad[0]):.0f} deg crosses the ridge"
+
+
+def test_bad_inputs_give_no_site_with_reason():
+    res = search_sites(np.zeros((0, 3)), np.zeros(0, dtype=int))
+    assert res.best is None and res.no_site == NO_SITE_EMPTY
+    nan = np.full((50, 3), np.nan)
+    res = search_sites(nan, np.full(50, PAVED))
+    assert res.no_site == NO_SITE_NO_FINITE and res.n_dropped_nonfinite == 50
+    pts, lab = cloud(-3, 3, -3, 3, seed=17)
+    res = search_sites(pts, np.full(lab.shape, -1))
+    assert res.no_site == NO_SITE_UNLABELLED
+    res = search_sites(pts, np.full(lab.shape, WATER))
+    assert res.no_site == NO_SITE_NO_LANDABLE
+    # NaN rows and junk labels mixed into a good map are dropped and counted; a site is found.
+    bad = pts.copy()
+    bad[::20, 1] = np.nan
+    lab2 = lab.copy()
+    lab2[1::20] = 99
+    res = search_sites(bad, lab2)
+    assert res.best is not None, f"good map with some NaN rows: {res.no_site} {res.rejected}"
+    assert res.n_dropped_nonfinite == len(bad[::20]) and res.n_bad_labels == len(lab2[1::20])
+    # Label probabilities instead of labels.
+    prob = np.zeros((len(lab), 11))
+    prob[:, PAVED] = 0.9
+    prob[:, GRASS] = 0.1
+    res = search_sites(pts, prob)
+    assert res.class_index == PAVED
+    # Low confidence makes points unlabelled.
+    res = search_sites(pts, lab, confidences=np.full(len(lab), 0.2), config=SiteSearchConfig(min_label_confidence=0.5))
+    assert res.no_site == NO_SITE_UNLABELLED
+    with pytest.raises(ValueError):
+        search_sites(pts, lab[:-1])
+
+
+def test_config_from_dict_rejects_unknown_keys():
+    cfg = SiteSearchConfig.from_dict({"footprint_radius_m": 0.6, "gear": {"kind": "skids"}})
+    assert cfg.candidate_radius_m == pytest.approx(0.8) and cfg.gear.kind == "skids"
+    with pytest.raises(ValueError, match="footprint_radius"):
+        SiteSearchConfig.from_dict({"footprint_radius": 0.6})
+    with pytest.raises(ValueError, match="max_slope_deg"):
+        SiteSearchConfig(max_slope_deg=0)
