@@ -178,6 +178,8 @@ def propagate(
     t_end_ns: int,
     noise: ImuNoise,
     gravity_m_s2: float,
+    gap_ns: int | None = None,
+    gap_noise_scale: float = 10.0,
 ) -> tuple[NavState, np.ndarray, ImuTrajectory, int]:
     """Integrate from ``state.stamp_ns`` to ``t_end_ns`` (IMU clock).
 
@@ -191,6 +193,8 @@ def propagate(
     Returns:
         ``(state at t_end, P (15,15), trajectory for deskew, longest input gap in ns)``; the gap counts
         the spans from the state time to the first sample and from the last sample to ``t_end``.
+        Steps inside a hole longer than ``gap_ns`` between samples get ``gap_noise_scale`` times the
+        gyro and accel noise: the inputs there are guessed, and the covariance says so.
     """
     t_a, t_b = int(state.stamp_ns), int(t_end_ns)
     inner = stamps_ns[(stamps_ns > t_a) & (stamps_ns < t_b)]
@@ -216,6 +220,15 @@ def propagate(
         w_in = np.zeros((n_seg, 3))
         f_in = np.tile(state.R_map_body.T @ np.array([0.0, 0.0, gravity_m_s2]) + state.ba_m_s2, (n_seg, 1))
     g_vec = np.array([0.0, 0.0, -gravity_m_s2])
+    inflate = np.ones(n_seg)
+    if gap_ns is not None:
+        if stamps_ns.size:
+            j = np.searchsorted(stamps_ns, mid, side="right")
+            lo = np.where(j > 0, stamps_ns[np.maximum(j - 1, 0)], -np.inf)
+            hi = np.where(j < stamps_ns.size, stamps_ns[np.minimum(j, stamps_ns.size - 1)], np.inf)
+            inflate[(hi - lo) > gap_ns] = gap_noise_scale**2
+        else:
+            inflate[:] = gap_noise_scale**2
 
     R = state.R_map_body.copy()
     p = state.p_map_m.copy()
@@ -245,8 +258,8 @@ def propagate(
         F[6:9, 0:3] = -skew(R @ f) * dt
         F[6:9, 12:15] = -R * dt
         P = F @ P @ F.T
-        P[0:3, 0:3] += qg * dt * I3
-        P[6:9, 6:9] += qa * dt * I3
+        P[0:3, 0:3] += inflate[k] * qg * dt * I3
+        P[6:9, 6:9] += inflate[k] * qa * dt * I3
         P[9:12, 9:12] += qbg * dt * I3
         P[12:15, 12:15] += qba * dt * I3
         # nominal state

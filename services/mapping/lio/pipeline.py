@@ -260,6 +260,8 @@ class LioPipeline:
         self.stats["dropped_" + reason] += 1
 
     def _drop(self, reason: str) -> None:
+        """Count a dropped sweep (sweep-level reasons only)."""
+        self.stats["sweeps_dropped"] += 1
         self._count_drop(reason)
         return None
 
@@ -338,7 +340,9 @@ class LioPipeline:
         last = self._imu.last_stamp_ns
         if last is None or t_ref - last > self.cfg.max_imu_extrapolation_ns:
             return self._drop("imu_stale")
-        pred, P, traj, max_gap = propagate(st, self._P, t, g, a, t_ref, self.cfg.imu_noise, self.cfg.gravity_m_s2)
+        pred, P, traj, max_gap = propagate(
+            st, self._P, t, g, a, t_ref, self.cfg.imu_noise, self.cfg.gravity_m_s2, self.cfg.imu_gap_ns
+        )
         gap = max_gap > self.cfg.imu_gap_ns
         if gap:
             self.stats["imu_gaps"] += 1

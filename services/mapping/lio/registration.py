@@ -42,7 +42,7 @@ class RegistrationConfig:
     kernel: str = "cauchy"  # "cauchy" or "huber"
     kernel_scale_m: float = 0.1
     max_residual_m: float = 0.5
-    degeneracy_ratio: float = 0.01
+    degeneracy_ratio: float = 2e-3
     min_residuals: int = 30
     max_correction_m: float = 1.5
     max_correction_rad: float = 0.2

@@ -177,7 +177,7 @@ def lidar_sweep(world: World, traj: Trajectory, t0: float, n_cols=1800, period=0
     # box-hit flag: compare with ground-only distance
     tg = World([], True).raycast(o_w, d_w)
     ok = np.isfinite(t) & (t < max_range)
-    rng_m = t + range_sigma * rng.standard_normal(t.shape)
+    rng_m = np.where(ok, t, 0.0) + range_sigma * rng.standard_normal(t.shape)
     xyz = (d_l.reshape(-1, 3) * rng_m[:, None])[ok]
     ring = np.tile(np.arange(32, dtype=np.uint16), n_cols)[ok]
     toff = np.repeat(np.rint((tc - t0) * 1e9).astype(np.int64), 32)[ok]
@@ -212,3 +212,15 @@ def run_pipeline(pipe, world, traj, t_start, t_stop, n_cols=900, imu_kwargs=None
         t += 0.1
         i += 1
     return results, truth
+
+
+class ConstantMotion(Trajectory):
+    """Constant velocity ``v`` (3,) m/s and yaw rate ``yaw_rate`` rad/s from ``p0`` (deskew test)."""
+
+    def __init__(self, p0=(0.0, 0.0, 6.0), v=(5.0, 0.0, 0.0), yaw_rate=1.0):
+        self.p0, self.v, self.yaw_rate = np.asarray(p0, float), np.asarray(v, float), float(yaw_rate)
+
+    def pose(self, t):
+        t = np.asarray(t, np.float64)
+        p = self.p0 + t[..., None] * self.v
+        return rot_z(self.yaw_rate * t), p

@@ -1,0 +1,92 @@
+"""End-to-end LIO on synthetic flights: a cluttered descent, and flat ground (degenerate)."""
+
+import lio_synth as synth
+import numpy as np
+import pytest
+
+from services.mapping.lio import LioConfig, LioPipeline, ate, rpe
+
+
+def _config(traj, **kw):
+    return LioConfig(T_body_lidar=synth.T_BODY_LIDAR, initial_position_m=tuple(traj.pose(0.0)[1]), **kw)
+
+
+@pytest.fixture(scope="module")
+def descent():
+    # hover 0.5 s (static init), then 10 m -> 2 m, 6 m east, 2 m north and back, 1 rad of yaw, +-3 deg tilt
+    traj = synth.Trajectory(t_hover=0.5, t_end=6.5, z0=10.0, z_end=2.0, dx=6.0, dy=2.0, yaw_end=1.0)
+    world = synth.cluttered_world(seed=1)
+    pipe = LioPipeline(_config(traj))
+    res, truth = synth.run_pipeline(pipe, world, traj, 0.3, 7.0, n_cols=900)
+    return pipe, res, np.array(truth)
+
+
+def test_descent_over_clutter_is_recovered(descent):
+    pipe, res, truth = descent
+    assert len(res) >= 60, f"only {len(res)} results, stats {dict(pipe.stats)}"
+    est = np.array([r.T_map_body for r in res])
+    # same origin by construction (initial position given, yaw 0): no alignment
+    e = ate(est, truth, align="none")
+    assert e.rmse_m <= 0.10, f"ATE {e.rmse_m:.3f} m (max {e.max_m:.3f} m)"
+    assert e.max_m <= 0.20, f"max position error {e.max_m:.3f} m"
+    assert e.rot_rmse_rad <= np.deg2rad(1.0), f"rotation RMSE {np.rad2deg(e.rot_rmse_rad):.2f} deg"
+    r1 = rpe(est, truth, delta=10)  # 1 s segments
+    assert r1.rmse_m <= 0.08, f"RPE over 1 s {r1.rmse_m:.3f} m"
+    v_err = np.array([np.linalg.norm(r.velocity_map_m_s - (truth[min(i + 1, len(res) - 1), :3, 3] -
+                                                             truth[max(i - 1, 0), :3, 3]) / 0.2)
+                      for i, r in enumerate(res)])
+    assert np.median(v_err) <= 0.15, f"median velocity error {np.median(v_err):.3f} m/s"
+    assert all(r.n_residuals_used > 200 for r in res[1:]), "a sweep registered with few residuals"
+    assert pipe.stats["registration_rejected"] == 0
+
+
+def test_descent_map_is_consistent_and_bounded(descent):
+    pipe, res, truth = descent
+    pts = pipe.map_points()
+    assert 1000 < pts.shape[0] <= pipe.map.n * pipe.cfg.max_points_per_voxel
+    # ground points of the map lie on z = 0 (the map frame equals the world frame here)
+    ground = pts[(np.abs(pts[:, 2]) < 0.3) & (np.linalg.norm(pts[:, :2], axis=1) < 20)]
+    assert ground.shape[0] > 500
+    assert np.sqrt(np.mean(ground[:, 2] ** 2)) <= 0.05, f"map ground RMS height {np.sqrt(np.mean(ground[:, 2]**2)):.3f} m"
+    last = res[-1]
+    assert last.points_map.dtype == np.float32 and last.points_map.shape[1] == 3
+    assert last.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(last.covariance) > 0)
+
+
+def test_flat_ground_is_degenerate_and_held_by_prior():
+    # ground only, 6 m up, drifting east at 0.6 m/s with yaw: LiDAR sees z, roll, pitch only
+    traj = synth.Hover(z=6.0, vx=0.6, yaw_end=0.3)
+    world = synth.World([], ground=True)
+    sig = 0.2
+    rng = np.random.default_rng(5)
+
+    def prior(pipe, t_ns):  # GNSS-like autopilot position, sigma 0.2 m, no attitude information
+        _, p = traj.pose(t_ns * 1e-9)
+        pipe.add_prior(t_ns, p + sig * rng.standard_normal(3), [0, 0, 0, 1], np.diag([sig**2] * 3 + [1e6] * 3))
+
+    imu = dict(accel_bias=(0.08, -0.06, 0.04))  # lateral accel bias: dead reckoning drifts sideways
+    pipe = LioPipeline(_config(traj))
+    res, truth = synth.run_pipeline(pipe, world, traj, 0.3, 6.0, n_cols=600, prior_fn=prior, imu_kwargs=imu)
+    truth = np.array(truth)
+    est = np.array([r.T_map_body for r in res])
+    d = est[:, :3, 3] - truth[:, :3, 3]
+    lat = np.linalg.norm(d[:, :2], axis=1)
+    assert len(res) >= 50
+    flagged = np.array([r.degenerate for r in res[1:]])
+    assert flagged.mean() >= 0.9, f"degeneracy flagged on {flagged.mean():.0%} of sweeps"
+    for r in res[1:]:
+        if r.degenerate:
+            assert {"x", "y", "rot_z"} <= set(r.degenerate_axes), f"axes {r.degenerate_axes}"
+            assert "z" not in r.degenerate_axes, "height is observed by the ground"
+    assert np.max(np.abs(d[:, 2])) <= 0.05, f"height error up to {np.max(np.abs(d[:, 2])):.3f} m"
+    assert np.max(lat) <= 2.5 * sig, f"lateral error up to {np.max(lat):.2f} m with a {sig} m prior"
+    assert np.sqrt(np.mean(lat**2)) <= sig, f"lateral RMS {np.sqrt(np.mean(lat**2)):.2f} m"
+
+    # without the prior the same flight keeps the IMU laterally: it drifts, but the covariance says so
+    pipe2 = LioPipeline(_config(traj))
+    res2, truth2 = synth.run_pipeline(pipe2, world, traj, 0.3, 6.0, n_cols=600, imu_kwargs=imu)
+    d2 = np.array([r.T_map_body[:3, 3] for r in res2]) - np.array(truth2)[:, :3, 3]
+    sig_xy = np.sqrt(res2[-1].covariance[0, 0])
+    assert np.max(np.abs(d2[:, 2])) <= 0.05, f"height error (no prior) up to {np.max(np.abs(d2[:, 2])):.3f} m"
+    assert sig_xy >= 0.5, f"lateral sigma should grow without a prior, is {sig_xy:.2f} m"
+    assert np.linalg.norm(d2[-1, :2]) <= 3 * sig_xy, "lateral drift exceeds the reported 3 sigma"
