@@ -1,0 +1,247 @@
+"""The vision service (vision host): camera -> segmentation -> candidates (+ tracking) -> bus.
+
+Per frame, always the newest one (older frames are dropped and counted, never queued):
+1. segment it (Fast-SCNN on onnxruntime) unless tracking is on and segmentation is not due;
+2. publish `vision/mask` (zlib, lossless) and `vision/candidates` (connected landable regions);
+3. when a `flight/track_request` started tracking, run the tracker and publish `vision/track`;
+4. now and then publish `vision/preview`, a small JPEG with the overlay.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pydantic import Field
+
+from services.runtime import Bus, Cached, Fifo, Service, ServiceConfig, StrictModel
+from shared_schema.classes import CLASSES, class_table_digest
+from shared_schema.keys import (FLIGHT_TELEMETRY, FLIGHT_TRACK_REQUEST, MAPPING_ODOMETRY, VISION_CANDIDATES,
+                                VISION_MASK, VISION_PREVIEW, VISION_TRACK)
+from shared_schema import messages as msg
+
+from .camera import CameraConfig, Frame, ZenohCameraConfig, make_camera
+from .candidates import Candidate, extract_candidates
+
+log = logging.getLogger(__name__)
+
+MODELS = Path(__file__).resolve().parent / "models"
+PALETTE = np.array([c.rgb for c in CLASSES], np.uint8)
+
+
+class SegmentationConfig(StrictModel):
+    model: str = str(MODELS / "fastscnn_sim.onnx")
+    providers: list[str] = Field(default_factory=lambda: ["TensorrtExecutionProvider", "CUDAExecutionProvider",
+                                                          "CPUExecutionProvider"])
+    intra_op_threads: int = Field(0, ge=0, le=64)
+    inter_op_threads: int = Field(0, ge=0, le=64)
+    rate_hz_while_tracking: float = Field(2.0, ge=0.0)
+    min_area_px: int = Field(200, ge=1)
+    max_candidates: int = Field(16, ge=1)
+
+
+class TrackerSettings(StrictModel):
+    enabled: bool = True
+    model_dir: str = str(MODELS)
+    providers: list[str] = Field(default_factory=lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    intra_op_threads: int = Field(0, ge=0, le=64)
+
+
+class PreviewConfig(StrictModel):
+    rate_hz: float = Field(2.0, ge=0.0, le=30.0)
+    width: int = Field(320, ge=32, le=1920)
+    jpeg_quality: int = Field(70, ge=10, le=100)
+
+
+class VisionConfig(ServiceConfig):
+    camera: CameraConfig = Field(default_factory=ZenohCameraConfig)
+    segmentation: SegmentationConfig = Field(default_factory=SegmentationConfig)
+    tracker: TrackerSettings = Field(default_factory=TrackerSettings)
+    preview: PreviewConfig = Field(default_factory=PreviewConfig)
+    # telemetry or odometry older than this gives no altitude (areas then stay in pixels)
+    altitude_max_age_s: float = Field(1.0, gt=0)
+
+
+def candidate_message(c: Candidate) -> msg.Candidate:
+    (cx, cy), (w, h), ang = c.rotated_rect
+    return msg.Candidate(id=c.id, class_id=c.class_index, area_px=int(c.area_px), area_m2=c.area_m2,
+                         centroid_px=np.asarray(c.centroid_px, float), bbox_xywh=np.asarray(c.bbox_xywh, np.int32),
+                         rect=msg.RotatedRect(float(cx), float(cy), float(w), float(h), float(ang)),
+                         compactness=float(c.compactness), score=float(c.score))
+
+
+def overlay(frame_rgb: np.ndarray, labels: np.ndarray, width: int, cands: list[Candidate] = (),
+            track: msg.Track | None = None) -> np.ndarray:
+    """Small RGB preview: the frame blended with the class colours, candidate boxes and the track."""
+    h, w = labels.shape
+    scale = width / w
+    size = (width, max(1, int(round(h * scale))))
+    small = cv2.resize(frame_rgb, size, interpolation=cv2.INTER_AREA)
+    lab = cv2.resize(labels, size, interpolation=cv2.INTER_NEAREST)
+    out = cv2.addWeighted(small, 0.55, PALETTE[lab], 0.45, 0.0)
+    for c in cands[:5]:
+        x, y, bw, bh = (np.asarray(c.bbox_xywh, float) * scale).astype(int)
+        cv2.rectangle(out, (x, y), (x + bw, y + bh), (255, 255, 255), 1)
+    if track is not None and track.state == "TRACKING" and track.rect is not None:
+        r = track.rect
+        pts = cv2.boxPoints(((r.cx * scale, r.cy * scale), (r.w * scale, r.h * scale), r.angle_deg))
+        cv2.polylines(out, [pts.astype(np.int32)], True, (255, 0, 0), 2)
+    return out
+
+
+class VisionService(Service):
+    name = "vision"
+    config_class = VisionConfig
+    step_timeout_s = 0.05
+
+    def setup(self, bus: Bus) -> None:
+        from .segmenter import Segmenter
+
+        cfg: VisionConfig = self.config
+        sc = cfg.segmentation
+        # a missing or wrong model stops start-up here, with the segmenter's message
+        self.segmenter = Segmenter(sc.model, providers=sc.providers, intra_op_threads=sc.intra_op_threads,
+                                   inter_op_threads=sc.inter_op_threads)
+        self.model_name = f"{Path(sc.model).name}@{self.segmenter.contract.model_version}"
+        self.digest = class_table_digest()
+        self.tracker = self._make_tracker(cfg.tracker)
+        self.camera = make_camera(cfg.camera, self.stats)
+        self.camera.start(bus)
+        self.pub_mask = bus.publisher(VISION_MASK)
+        self.pub_cands = bus.publisher(VISION_CANDIDATES)
+        self.pub_track = bus.publisher(VISION_TRACK)
+        self.pub_preview = bus.publisher(VISION_PREVIEW)
+        self.requests: Fifo[msg.TrackRequest] = Fifo(32)
+        bus.subscribe(FLIGHT_TRACK_REQUEST, self.requests.put)
+        self.telemetry: Cached[msg.Telemetry] = Cached()
+        self.odometry: Cached[msg.Odometry] = Cached()
+        bus.subscribe(FLIGHT_TELEMETRY, self.telemetry.put)
+        bus.subscribe(MAPPING_ODOMETRY, self.odometry.put)
+        self.last_candidates: msg.Candidates | None = None
+        self._cand_objs: list[Candidate] = []
+        self._last_seg_t = 0.0
+        self._next_preview = 0.0
+        self._reported_frame_drops = 0
+        self.track_request: msg.TrackRequest | None = None
+        self.last_track: msg.Track | None = None
+
+    def _make_tracker(self, tc: TrackerSettings):
+        if not tc.enabled:
+            return None
+        try:
+            from .tracker import load_tracker
+        except ImportError as e:
+            log.warning("tracking disabled: tracker module not available (%s)", e)
+            return None
+        return load_tracker(Path(tc.model_dir), providers=tc.providers, intra_op_threads=tc.intra_op_threads)
+
+    def altitude_m(self) -> float | None:
+        max_age = int(self.config.altitude_max_age_s * 1e9)
+        odo = self.odometry.get(max_age)
+        if odo is not None:
+            return float(odo.position_m[2])
+        tel = self.telemetry.get(max_age)
+        return float(tel.position_m[2]) if tel is not None else None
+
+    def step(self, timeout_s: float) -> None:
+        self._handle_requests()
+        frame = self.camera.read(timeout_s)
+        self._count_frame_drops()
+        if frame is None:
+            return
+        self.stats.count("frames")
+        tracking = self.tracker is not None and self.track_request is not None
+        now = time.monotonic()
+        seg_due = not tracking or (self.config.segmentation.rate_hz_while_tracking > 0 and
+                                   now - self._last_seg_t >= 1.0 / self.config.segmentation.rate_hz_while_tracking)
+        labels = None
+        if seg_due:
+            labels = self._segment(frame)
+            self._last_seg_t = now
+        if tracking:
+            self._track(frame)
+        if labels is not None and self.config.preview.rate_hz > 0 and now >= self._next_preview:
+            self._preview(frame, labels)
+            self._next_preview = now + 1.0 / self.config.preview.rate_hz
+
+    def _count_frame_drops(self) -> None:
+        d = self.camera.dropped
+        if d > self._reported_frame_drops:
+            # newest-frame policy: frames overwritten before we got to them
+            self.stats.drop("stale_frame", n=d - self._reported_frame_drops)
+            self._reported_frame_drops = d
+
+    def _segment(self, frame: Frame) -> np.ndarray:
+        labels = self.segmenter.segment(frame.image_rgb)
+        self.pub_mask.put(msg.LabelMask.from_labels(labels, stamp_ns=frame.stamp_ns, seq=frame.seq, info=frame.info,
+                                                    class_digest=self.digest, model=self.model_name))
+        alt = self.altitude_m()
+        sc = self.config.segmentation
+        cands = extract_candidates(labels, frame.info.K, alt if alt and alt > 0.5 else None,
+                                   min_area_px=sc.min_area_px, max_candidates=sc.max_candidates)
+        self._cand_objs = cands
+        self.last_candidates = msg.Candidates(stamp_ns=frame.stamp_ns, seq=frame.seq, width=frame.info.width,
+                                              height=frame.info.height, altitude_m=alt,
+                                              candidates=[candidate_message(c) for c in cands])
+        self.pub_cands.put(self.last_candidates)
+        self.stats.count("masks")
+        return labels
+
+    def _handle_requests(self) -> None:
+        for req in self.requests.drain():
+            if req.stop:
+                log.info("tracking stopped by %s (request %d)", req.source, req.request_id)
+                self.track_request = None
+                if self.tracker is not None:
+                    self.tracker.reset()
+                continue
+            self._pending = req
+            self.track_request = req
+            self._initialised = False
+            log.info("track request %d from %s: candidate %s box %s", req.request_id, req.source,
+                     req.candidate_id, None if req.bbox_xywh is None else req.bbox_xywh.tolist())
+
+    def _request_box(self, req: msg.TrackRequest) -> np.ndarray | None:
+        if req.bbox_xywh is not None:
+            return np.asarray(req.bbox_xywh, float)
+        cands = self.last_candidates
+        if cands is None or req.candidate_id is None:
+            return None
+        if req.candidates_seq is not None and req.candidates_seq != cands.seq:
+            # ids are per frame; an old id is looked up by nothing else than its frame
+            self.stats.drop("track_request_stale_candidates", f"request {req.request_id}: seq {req.candidates_seq}")
+        for c in cands.candidates:
+            if c.id == req.candidate_id:
+                return c.bbox_xywh.astype(float)
+        return None
+
+    def _track(self, frame: Frame) -> None:
+        req = self.track_request
+        if not self._initialised:
+            box = self._request_box(req)
+            if box is None:
+                self.stats.drop("track_request_unknown_target", f"request {req.request_id}")
+                self.track_request = None
+                return
+            self.tracker.init(frame.image_rgb, box)
+            self._initialised = True
+        res = self.tracker.track(frame.image_rgb, candidates=self._cand_objs)
+        self.last_track = self.tracker.to_message(res, frame, req.request_id, self.altitude_m())
+        self.pub_track.put(self.last_track)
+        self.stats.count("tracks")
+
+    def _preview(self, frame: Frame, labels: np.ndarray) -> None:
+        pc = self.config.preview
+        img = overlay(frame.image_rgb, labels, pc.width, self._cand_objs, self.last_track)
+        ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, pc.jpeg_quality])
+        if ok:
+            self.pub_preview.put(msg.Preview(stamp_ns=frame.stamp_ns, jpeg=jpg.tobytes(), width=img.shape[1],
+                                             height=img.shape[0]))
+
+    def teardown(self) -> None:
+        cam = getattr(self, "camera", None)
+        if cam is not None:
+            cam.close()

@@ -1,0 +1,121 @@
+"""The vision service on a real bus: a frame on sensors/camera/image becomes a mask and candidates."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from services.runtime import Bus, Fifo, open_session
+from services.vision.service import VisionConfig, VisionService
+from shared_schema import Keys
+from shared_schema import messages as m
+from shared_schema.classes import GRASS, PAVED
+from shared_schema.keys import CAMERA_IMAGE, VISION_CANDIDATES, VISION_MASK, VISION_PREVIEW
+from support.toy_models import bright_is_paved_model
+
+H, W = 96, 128
+K = np.array([[100.0, 0, W / 2], [0, 100.0, H / 2], [0, 0, 1]])
+
+
+def _frame(seq: int, x0=40, y0=30, side=32):
+    img = np.full((H, W, 3), (40, 90, 40), np.uint8)  # dark: grass by the toy rule
+    img[y0:y0 + side, x0:x0 + side] = (200, 200, 200)  # bright: paved
+    info = m.CameraInfo(W, H, K, np.zeros(5))
+    return img, m.CameraImage(stamp_ns=1_000_000 * seq, seq=seq, encoding="rgb8", data=img, jpeg=None, info=info)
+
+
+@pytest.fixture
+def vision(tmp_path, client_settings):
+    model = bright_is_paved_model(tmp_path / "toy.onnx", H, W)
+    cfg = VisionConfig(vehicle_id="v1", zenoh=client_settings,
+                       segmentation={"model": str(model), "intra_op_threads": 1, "min_area_px": 50},
+                       tracker={"enabled": False}, preview={"rate_hz": 20.0, "width": 64})
+    svc = VisionService(cfg)
+    t = threading.Thread(target=svc.run, daemon=True)
+    t.start()
+    yield svc
+    svc.request_stop()
+    t.join(timeout=5)
+    assert not t.is_alive(), "vision did not stop within 5 s"
+
+
+def test_frame_becomes_mask_candidates_and_preview(vision, client_settings):
+    keys = Keys("v1")
+    with open_session(client_settings) as s:
+        bus = Bus(s, keys)
+        masks, cands, previews = Fifo(), Fifo(), Fifo()
+        bus.subscribe(VISION_MASK, masks.put)
+        bus.subscribe(VISION_CANDIDATES, cands.put)
+        bus.subscribe(VISION_PREVIEW, previews.put)
+        pub = bus.publisher(CAMERA_IMAGE)
+        deadline = time.monotonic() + 20
+        mask = None
+        seq = 0
+        while mask is None and time.monotonic() < deadline:  # until the service is up and subscribed
+            seq += 1
+            img, frame = _frame(seq)
+            pub.put(frame)
+            mask = masks.take(0.5)
+        assert mask is not None, "no mask within 20 s"
+        labels = mask.labels()
+        expect = np.where(img.max(axis=2) >= 128, PAVED, GRASS)
+        assert labels.shape == (H, W)
+        assert (labels == expect).mean() == 1.0, "mask differs from the model's known rule"
+        assert mask.stamp_ns == frame.stamp_ns and mask.seq == frame.seq, "mask not stamped with its frame"
+        c = cands.take(5.0)
+        assert c is not None and c.seq == mask.seq
+        paved = [x for x in c.candidates if x.class_id == PAVED]
+        assert len(paved) == 1, [x.class_id for x in c.candidates]
+        x, y, w, h = paved[0].bbox_xywh.tolist()
+        assert abs(x - 40) <= 2 and abs(y - 30) <= 2 and abs(w - 32) <= 3 and abs(h - 32) <= 3, (x, y, w, h)
+        assert abs(paved[0].area_px - 32 * 32) <= 0.1 * 32 * 32
+        p = previews.take(5.0)
+        assert p is not None
+        jpg = cv2.imdecode(np.frombuffer(p.jpeg, np.uint8), cv2.IMREAD_COLOR)
+        assert jpg is not None and jpg.shape[1] == 64
+
+
+def test_bad_frames_are_dropped_and_counted(vision, client_settings):
+    keys = Keys("v1")
+    with open_session(client_settings) as s:
+        bus = Bus(s, keys)
+        masks = Fifo()
+        bus.subscribe(VISION_MASK, masks.put)
+        pub = bus.publisher(CAMERA_IMAGE)
+        info = m.CameraInfo(W, H, K, np.zeros(5))
+        deadline = time.monotonic() + 20
+        while masks.take(0.3) is None and time.monotonic() < deadline:
+            pub.put(_frame(1)[1])
+        assert time.monotonic() < deadline, "service never came up"
+        masks.drain()
+        bad_jpeg = m.CameraImage(stamp_ns=5, seq=900, encoding="jpeg", data=None, jpeg=b"\xff\xd8garbage", info=info)
+        pub.put(bad_jpeg)
+        time.sleep(0.3)
+        # a frame whose size disagrees with the model's own input is resized, not refused; a frame
+        # whose pixels disagree with its CameraInfo is refused by the codec and never arrives
+        s.put(keys.topic(CAMERA_IMAGE), b"\x00not msgpack")
+        time.sleep(0.3)
+        pub.put(_frame(901)[1])
+        ok = masks.take(5.0)
+        assert ok is not None and ok.seq == 901, "service stopped producing masks after bad input"
+        drops = vision.stats.snapshot()[1]
+        assert drops.get("corrupt_frame") == 1, drops
+        assert drops.get("decode:sensors/camera/image") == 1, drops
+
+
+def test_missing_or_mismatched_model_stops_start(tmp_path, router_endpoint, subprocess_env):
+    cfg = tmp_path / "vision.toml"
+    bad = bright_is_paved_model(tmp_path / "bad.onnx", H, W, digest="0000000000000000")
+    for model, needle in [(tmp_path / "nope.onnx", "not found"), (bad, "class table")]:
+        cfg.write_text(f'[zenoh]\nconnect = ["{router_endpoint}"]\n[segmentation]\nmodel = "{model}"\n'
+                       '[tracker]\nenabled = false\n')
+        r = subprocess.run([sys.executable, "-m", "services.runtime.cli", "run", "vision", "--config", str(cfg)],
+                           env=subprocess_env, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 1, r.stderr[-2000:]
+        assert needle in r.stderr, r.stderr[-2000:]
