@@ -56,9 +56,15 @@ def ate(T_est: np.ndarray, T_gt: np.ndarray, align: str = "none") -> TrajectoryE
         raise ValueError(f"need matched non-empty pose lists, got {T_est.shape} vs {T_gt.shape}")
     T_est = _align(T_est, T_gt, align)
     dp = np.linalg.norm(T_est[:, :3, 3] - T_gt[:, :3, 3], axis=1)
-    dr = np.array([np.linalg.norm(so3_log(g[:3, :3].T @ e[:3, :3])) for e, g in zip(T_est, T_gt, strict=True)])
+    dr = np.array(
+        [np.linalg.norm(so3_log(g[:3, :3].T @ e[:3, :3])) for e, g in zip(T_est, T_gt, strict=True)]
+    )
     return TrajectoryError(
-        float(np.sqrt(np.mean(dp**2))), float(dp.max()), float(np.sqrt(np.mean(dr**2))), float(dr.max()), dp.size
+        float(np.sqrt(np.mean(dp**2))),
+        float(dp.max()),
+        float(np.sqrt(np.mean(dr**2))),
+        float(dr.max()),
+        dp.size,
     )
 
 
@@ -82,6 +88,9 @@ def rpe(T_est: np.ndarray, T_gt: np.ndarray, delta: int = 1) -> TrajectoryError:
         dr.append(np.linalg.norm(so3_log(E[:3, :3])))
     dp_a, dr_a = np.asarray(dp), np.asarray(dr)
     return TrajectoryError(
-        float(np.sqrt(np.mean(dp_a**2))), float(dp_a.max()), float(np.sqrt(np.mean(dr_a**2))), float(dr_a.max()),
+        float(np.sqrt(np.mean(dp_a**2))),
+        float(dp_a.max()),
+        float(np.sqrt(np.mean(dr_a**2))),
+        float(dr_a.max()),
         dp_a.size,
     )

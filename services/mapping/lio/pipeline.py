@@ -144,7 +144,9 @@ class LioPipeline:
             return False
         return True
 
-    def add_prior(self, stamp_ns: int, position_m: np.ndarray, quat_xyzw: np.ndarray, cov: np.ndarray) -> bool:
+    def add_prior(
+        self, stamp_ns: int, position_m: np.ndarray, quat_xyzw: np.ndarray, cov: np.ndarray
+    ) -> bool:
         """Queue an external pose estimate (e.g. the autopilot's); used in degenerate directions.
 
         Args:
@@ -222,9 +224,13 @@ class LioPipeline:
         order = ring_order(ring, t_pts)
         if order is None:
             curv = ring_curvature(pts_l, ring, c.curvature_half_window)
-            return select_plane_features(pts_b, curv, c.curvature_max, c.feature_voxel_m, c.max_features, self._rng)
+            return select_plane_features(
+                pts_b, curv, c.curvature_max, c.feature_voxel_m, c.max_features, self._rng
+            )
         curv = ring_curvature(pts_l[order], ring[order], c.curvature_half_window)
-        sel = select_plane_features(pts_b[order], curv, c.curvature_max, c.feature_voxel_m, c.max_features, self._rng)
+        sel = select_plane_features(
+            pts_b[order], curv, c.curvature_max, c.feature_voxel_m, c.max_features, self._rng
+        )
         return np.sort(order[sel])
 
     # ------------------------------------------------------------------ output
@@ -297,7 +303,11 @@ class LioPipeline:
             xyz, t_off, ring = xyz[keep], t_off[keep], ring[keep]
         if xyz.shape[0] < self.cfg.min_points:
             return self._drop("too_few_points")
-        t_off_i = t_off.astype(np.int64) if np.issubdtype(t_off.dtype, np.integer) else np.rint(t_off).astype(np.int64)
+        t_off_i = (
+            t_off.astype(np.int64)
+            if np.issubdtype(t_off.dtype, np.integer)
+            else np.rint(t_off).astype(np.int64)
+        )
         t_pts = int(stamp_ns) + int(self.cfg.time_offset_lidar_to_imu_ns) + t_off_i
         t_ref = int(t_pts.max())
         if self._state is not None and t_ref <= self._state.stamp_ns:
@@ -327,9 +337,7 @@ class LioPipeline:
             bg,
             ba,
         )
-        self._P = np.diag(
-            [1e-4, 1e-4, 1e-6] + [1e-6] * 3 + [1e-2] * 3 + [1e-5] * 3 + [1e-2] * 3
-        )
+        self._P = np.diag([1e-4, 1e-4, 1e-6] + [1e-6] * 3 + [1e-2] * 3 + [1e-5] * 3 + [1e-2] * 3)
         self._imu.prune_before(self._state.stamp_ns)
         self.stats["initialised"] += 1
         return True
@@ -379,7 +387,9 @@ class LioPipeline:
         if self._n_map_updates % self.cfg.evict_every_n_sweeps == 0:
             self.map.evict(self._state.p_map_m)
 
-    def _result(self, upd: UpdateResult, traj, n_feat: int, pts_map: np.ndarray, imu_gap: bool) -> OdometryResult:
+    def _result(
+        self, upd: UpdateResult, traj, n_feat: int, pts_map: np.ndarray, imu_gap: bool
+    ) -> OdometryResult:
         st = upd.state
         perm = [3, 4, 5, 0, 1, 2]
         cov = upd.P[np.ix_(perm, perm)]
@@ -401,6 +411,3 @@ class LioPipeline:
             rms_residual_m=upd.rms_m,
             eigenvalues=upd.eigenvalues,
         )
-
-
-

@@ -117,10 +117,11 @@ def iterated_update(
     lam = np.zeros(6)
     deg = np.ones(6, bool)
     Qd_s = np.eye(6)
-    it = 0
+    n_iter = 0
     S = np.eye(6)
     Sinv = np.eye(6)
     for it in range(1, cfg.max_iterations + 1):
+        n_iter = it
         R, p = x.R_map_body, x.p_map_m
         pw = feats_body @ R.T + p
         nrm, cen, valid = vmap.match_planes(pw, cfg.max_residual_m)
@@ -167,7 +168,10 @@ def iterated_update(
         x = x.boxplus(dx)
         if n_used < cfg.min_residuals and prior is None:
             break
-        if np.linalg.norm(dx[0:3]) < cfg.convergence_rot_rad and np.linalg.norm(dx[3:6]) < cfg.convergence_pos_m:
+        if (
+            np.linalg.norm(dx[0:3]) < cfg.convergence_rot_rad
+            and np.linalg.norm(dx[3:6]) < cfg.convergence_pos_m
+        ):
             break
     P = np.linalg.inv(A)
     P = 0.5 * (P + P.T)
@@ -176,8 +180,11 @@ def iterated_update(
         np.linalg.norm(corr[3:6]) > cfg.max_correction_m or np.linalg.norm(corr[0:3]) > cfg.max_correction_rad
     )
     if rejected:
-        logger.warning("registration correction too large (%.2f m, %.3f rad): kept the IMU prediction",
-                       np.linalg.norm(corr[3:6]), np.linalg.norm(corr[0:3]))
+        logger.warning(
+            "registration correction too large (%.2f m, %.3f rad): kept the IMU prediction",
+            np.linalg.norm(corr[3:6]),
+            np.linalg.norm(corr[0:3]),
+        )
         x, P = pred.copy(), P_pred.copy()
         deg = np.ones(6, bool)
         Qd_s = np.eye(6)
@@ -190,7 +197,7 @@ def iterated_update(
         eigenvalues=lam,
         n_residuals=n_used,
         rms_m=rms,
-        iterations=it,
+        iterations=n_iter,
         rejected=rejected,
         prior_used=prior is not None and bool(np.any(deg)),
     )

@@ -194,7 +194,9 @@ class VoxelMap:
         return np.stack([(keys >> 42) & m, (keys >> 21) & m, keys & m], axis=1) - _OFF
 
     # ----------------------------------------------------------------- query
-    def match_planes(self, pts_map: np.ndarray, max_dist_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def match_planes(
+        self, pts_map: np.ndarray, max_dist_m: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Nearest usable plane for each point among its voxel and the 6 face neighbours.
 
         Args:

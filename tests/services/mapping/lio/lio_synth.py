@@ -123,12 +123,29 @@ class Hover(Trajectory):
     """Hover / slow drift at constant height (flat-ground test)."""
 
     def __init__(self, z=6.0, vx=0.0, t_hover=0.5, t_end=6.5, yaw_end=0.0):
-        super().__init__(t_hover=t_hover, t_end=t_end, z0=z, z_end=z, dx=vx * (t_end - t_hover), dy=0.0,
-                         yaw_end=yaw_end, tilt=0.0)
+        super().__init__(
+            t_hover=t_hover,
+            t_end=t_end,
+            z0=z,
+            z_end=z,
+            dx=vx * (t_end - t_hover),
+            dy=0.0,
+            yaw_end=yaw_end,
+            tilt=0.0,
+        )
 
 
-def imu_samples(traj: Trajectory, t0: float, t1: float, rate_hz=200.0, gyro_bias=(0.002, -0.001, 0.0015),
-                accel_bias=(0.03, -0.02, 0.04), gyro_sigma=1e-3, accel_sigma=1e-2, seed=0):
+def imu_samples(
+    traj: Trajectory,
+    t0: float,
+    t1: float,
+    rate_hz=200.0,
+    gyro_bias=(0.002, -0.001, 0.0015),
+    accel_bias=(0.03, -0.02, 0.04),
+    gyro_sigma=1e-3,
+    accel_sigma=1e-2,
+    seed=0,
+):
     """IMU stream ``(stamps_ns (M,), gyro (M,3) rad/s body, accel (M,3) m/s^2 body)``."""
     rng = np.random.default_rng(seed)
     t = np.arange(t0, t1, 1.0 / rate_hz)
@@ -158,16 +175,32 @@ class Sweep:
 ELEV_DEG = 1.4 + 2.81 * np.arange(32)
 
 
-def lidar_sweep(world: World, traj: Trajectory, t0: float, n_cols=1800, period=0.1, range_sigma=0.01,
-                max_range=100.0, seed=0, T_body_lidar=T_BODY_LIDAR, column_major=True) -> Sweep:
+def lidar_sweep(
+    world: World,
+    traj: Trajectory,
+    t0: float,
+    n_cols=1800,
+    period=0.1,
+    range_sigma=0.01,
+    max_range=100.0,
+    seed=0,
+    T_body_lidar=T_BODY_LIDAR,
+    column_major=True,
+) -> Sweep:
     """One sweep starting at ``t0`` s, as the sensor would report it (moving sensor, no deskew)."""
     rng = np.random.default_rng(seed)
     el = np.deg2rad(ELEV_DEG)
     az = 2 * np.pi * np.arange(n_cols) / n_cols
     tc = t0 + period * np.arange(n_cols) / n_cols
     # directions in the lidar frame, (cols, rings, 3)
-    d_l = np.stack([np.cos(el)[None, :] * np.cos(az)[:, None], np.cos(el)[None, :] * np.sin(az)[:, None],
-                    np.broadcast_to(np.sin(el)[None, :], (n_cols, 32))], -1)
+    d_l = np.stack(
+        [
+            np.cos(el)[None, :] * np.cos(az)[:, None],
+            np.cos(el)[None, :] * np.sin(az)[:, None],
+            np.broadcast_to(np.sin(el)[None, :], (n_cols, 32)),
+        ],
+        -1,
+    )
     Rb, pb = traj.pose(tc)
     R_wl = Rb @ T_body_lidar[:3, :3]
     p_wl = pb + Rb @ T_body_lidar[:3, 3]
@@ -189,10 +222,28 @@ def lidar_sweep(world: World, traj: Trajectory, t0: float, n_cols=1800, period=0
     return Sweep(int(round(t0 * 1e9)), xyz.astype(np.float32), toff, ring, world_pts, box_hit)
 
 
-def run_pipeline(pipe, world, traj, t_start, t_stop, n_cols=900, imu_kwargs=None, prior_fn=None, seed=0):
-    """Feed IMU (from t=0) and sweeps [t_start, t_stop) to ``pipe``; returns (results, truth T list)."""
+def run_pipeline(
+    pipe,
+    world,
+    traj,
+    t_start,
+    t_stop,
+    n_cols=900,
+    imu_kwargs=None,
+    prior_fn=None,
+    seed=0,
+    lidar_clock_lag_ns=0,
+    R_imu_body=None,
+):
+    """Feed IMU (from t=0) and sweeps [t_start, t_stop) to ``pipe``; returns (results, truth T list).
+
+    ``lidar_clock_lag_ns``: the LiDAR clock reads this much less than the IMU clock. ``R_imu_body``
+    (3,3): IMU samples are given in an IMU frame rotated from the body by this rotation.
+    """
     imu_kwargs = imu_kwargs or {}
     ts, gy, ac = imu_samples(traj, 0.0, t_stop + 0.2, seed=seed, **imu_kwargs)
+    if R_imu_body is not None:
+        gy, ac = gy @ R_imu_body.T, ac @ R_imu_body.T
     results, truth = [], []
     k_imu = 0
     t = t_start
@@ -205,7 +256,7 @@ def run_pipeline(pipe, world, traj, t_start, t_stop, n_cols=900, imu_kwargs=None
             k_imu += 1
         if prior_fn is not None:
             prior_fn(pipe, t_end_ns)
-        res = pipe.register_sweep(sw.stamp_ns, sw.xyz, sw.t_offset_ns, sw.ring)
+        res = pipe.register_sweep(sw.stamp_ns - lidar_clock_lag_ns, sw.xyz, sw.t_offset_ns, sw.ring)
         if res is not None:
             results.append(res)
             truth.append(traj.T(res.stamp_ns * 1e-9))

@@ -14,8 +14,9 @@ class Feeder:
         self.world = synth.cluttered_world(seed=1, keep_out=((-3, 6), (-3, 3)))
         self.ts, self.gy, self.ac = synth.imu_samples(traj, 0.0, t_end, seed=3)
         self.k = 0
-        self.pipe = LioPipeline(LioConfig(T_body_lidar=synth.T_BODY_LIDAR,
-                                          initial_position_m=tuple(traj.pose(0.0)[1])))
+        self.pipe = LioPipeline(
+            LioConfig(T_body_lidar=synth.T_BODY_LIDAR, initial_position_m=tuple(traj.pose(0.0)[1]))
+        )
 
     def imu_until(self, t_s, skip_from_s=None):
         while self.k < self.ts.size and self.ts[self.k] <= t_s * 1e9:
@@ -47,7 +48,12 @@ def test_bad_input_dropped_counted_and_recovered():
     for i in range(3):
         f.good(0.3 + 0.1 * i)
     # empty sweep, wrong shapes
-    assert p.register_sweep(int(0.6e9), np.zeros((0, 3), np.float32), np.zeros(0, np.int64), np.zeros(0, np.uint16)) is None
+    assert (
+        p.register_sweep(
+            int(0.6e9), np.zeros((0, 3), np.float32), np.zeros(0, np.int64), np.zeros(0, np.uint16)
+        )
+        is None
+    )
     assert st["dropped_empty"] == 1
     assert p.register_sweep(int(0.6e9), np.zeros((10, 2)), np.zeros(10), np.zeros(10)) is None
     assert p.register_sweep(int(0.6e9), sw.xyz, sw.t_offset_ns[:-1], sw.ring) is None

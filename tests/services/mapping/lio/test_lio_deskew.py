@@ -15,8 +15,9 @@ def test_deskew_fast_motion_sweep_matches_truth_within_2cm():
     sw = synth.lidar_sweep(world, traj, t0, n_cols=600, range_sigma=0.0, max_range=40.0)
     t_pts = sw.stamp_ns + sw.t_offset_ns
     t_ref = int(t_pts.max())
-    ts, gy, ac = synth.imu_samples(traj, 0.9, 1.2, gyro_bias=(0, 0, 0), accel_bias=(0, 0, 0), gyro_sigma=0.0,
-                                   accel_sigma=0.0)
+    ts, gy, ac = synth.imu_samples(
+        traj, 0.9, 1.2, gyro_bias=(0, 0, 0), accel_bias=(0, 0, 0), gyro_sigma=0.0, accel_sigma=0.0
+    )
     R0, p0 = traj.pose(t0)
     st = NavState(sw.stamp_ns, R0, p0, np.asarray(traj.v, float))
     pred, _, tr, _ = propagate(st, np.eye(15) * 1e-6, ts, gy, ac, t_ref, ImuNoise(), synth.G)

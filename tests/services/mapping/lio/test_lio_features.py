@@ -37,8 +37,12 @@ def test_curvature_of_even_line_is_zero_and_step_is_large():
 
 
 def test_plane_features_avoid_box_edges():
-    world = synth.World([(np.array([2.0, -1.5, 0.0]), np.array([4.0, 1.5, 1.5])),
-                         (np.array([-5.0, -4.0, 0.0]), np.array([-2.0, -1.0, 2.5]))])
+    world = synth.World(
+        [
+            (np.array([2.0, -1.5, 0.0]), np.array([4.0, 1.5, 1.5])),
+            (np.array([-5.0, -4.0, 0.0]), np.array([-2.0, -1.0, 2.5])),
+        ]
+    )
     traj = synth.Hover(z=5.0)
     sw = synth.lidar_sweep(world, traj, 0.0, n_cols=1800, range_sigma=0.005, max_range=40.0)
     order = ring_order(sw.ring, sw.t_offset_ns)
@@ -54,14 +58,18 @@ def test_plane_features_avoid_box_edges():
     frac_sel = near[sel].mean()
     assert 1000 <= sel.size <= 2000, f"{sel.size} features"
     assert base > 0.01, f"test scene has too few edge points ({base:.3f})"
-    assert frac_sel <= min(0.4 * base, 0.01), f"{frac_sel:.3%} of features at box edges vs {base:.3%} of all points"
+    assert frac_sel <= min(0.4 * base, 0.01), (
+        f"{frac_sel:.3%} of features at box edges vs {base:.3%} of all points"
+    )
     # the sharpest points are at box edges or next to a depth discontinuity along the ring
     r = np.linalg.norm(xyz, axis=1)
     jump = np.zeros(r.size, bool)
     for k in range(-5, 6):
         jump |= np.abs(np.roll(r, k) - r) > 0.3
     top = np.argsort(np.where(finite, c, -1))[-200:]
-    assert (near | jump)[top].mean() >= 0.9, f"only {(near | jump)[top].mean():.0%} of the sharpest points are edges"
+    assert (near | jump)[top].mean() >= 0.9, (
+        f"only {(near | jump)[top].mean():.0%} of the sharpest points are edges"
+    )
     # features lie on box faces too, not only on the ground
     assert np.count_nonzero(sw.box_hit[order][sel]) >= 20, "no features on the boxes"
 

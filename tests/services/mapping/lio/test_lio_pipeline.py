@@ -32,9 +32,15 @@ def test_descent_over_clutter_is_recovered(descent):
     assert e.rot_rmse_rad <= np.deg2rad(1.0), f"rotation RMSE {np.rad2deg(e.rot_rmse_rad):.2f} deg"
     r1 = rpe(est, truth, delta=10)  # 1 s segments
     assert r1.rmse_m <= 0.08, f"RPE over 1 s {r1.rmse_m:.3f} m"
-    v_err = np.array([np.linalg.norm(r.velocity_map_m_s - (truth[min(i + 1, len(res) - 1), :3, 3] -
-                                                             truth[max(i - 1, 0), :3, 3]) / 0.2)
-                      for i, r in enumerate(res)])
+    v_err = np.array(
+        [
+            np.linalg.norm(
+                r.velocity_map_m_s
+                - (truth[min(i + 1, len(res) - 1), :3, 3] - truth[max(i - 1, 0), :3, 3]) / 0.2
+            )
+            for i, r in enumerate(res)
+        ]
+    )
     assert np.median(v_err) <= 0.15, f"median velocity error {np.median(v_err):.3f} m/s"
     assert all(r.n_residuals_used > 200 for r in res[1:]), "a sweep registered with few residuals"
     assert pipe.stats["registration_rejected"] == 0
@@ -47,7 +53,9 @@ def test_descent_map_is_consistent_and_bounded(descent):
     # ground points of the map lie on z = 0 (the map frame equals the world frame here)
     ground = pts[(np.abs(pts[:, 2]) < 0.3) & (np.linalg.norm(pts[:, :2], axis=1) < 20)]
     assert ground.shape[0] > 500
-    assert np.sqrt(np.mean(ground[:, 2] ** 2)) <= 0.05, f"map ground RMS height {np.sqrt(np.mean(ground[:, 2]**2)):.3f} m"
+    assert np.sqrt(np.mean(ground[:, 2] ** 2)) <= 0.05, (
+        f"map ground RMS height {np.sqrt(np.mean(ground[:, 2] ** 2)):.3f} m"
+    )
     last = res[-1]
     assert last.points_map.dtype == np.float32 and last.points_map.shape[1] == 3
     assert last.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(last.covariance) > 0)
@@ -62,7 +70,9 @@ def test_flat_ground_is_degenerate_and_held_by_prior():
 
     def prior(pipe, t_ns):  # GNSS-like autopilot position, sigma 0.2 m, no attitude information
         _, p = traj.pose(t_ns * 1e-9)
-        pipe.add_prior(t_ns, p + sig * rng.standard_normal(3), [0, 0, 0, 1], np.diag([sig**2] * 3 + [1e6] * 3))
+        pipe.add_prior(
+            t_ns, p + sig * rng.standard_normal(3), [0, 0, 0, 1], np.diag([sig**2] * 3 + [1e6] * 3)
+        )
 
     imu = dict(accel_bias=(0.08, -0.06, 0.04))  # lateral accel bias: dead reckoning drifts sideways
     pipe = LioPipeline(_config(traj))
@@ -90,3 +100,21 @@ def test_flat_ground_is_degenerate_and_held_by_prior():
     assert np.max(np.abs(d2[:, 2])) <= 0.05, f"height error (no prior) up to {np.max(np.abs(d2[:, 2])):.3f} m"
     assert sig_xy >= 0.5, f"lateral sigma should grow without a prior, is {sig_xy:.2f} m"
     assert np.linalg.norm(d2[-1, :2]) <= 3 * sig_xy, "lateral drift exceeds the reported 3 sigma"
+
+
+def test_time_offset_and_imu_extrinsic_are_applied():
+    # LiDAR clock 30 ms behind the IMU clock; IMU mounted rotated 90 deg about z and upside down
+    traj = synth.Trajectory(t_hover=0.5, t_end=3.0, z0=8.0, z_end=6.0, dx=2.0, dy=1.0, yaw_end=0.5)
+    world = synth.cluttered_world(seed=1)
+    R_imu_body = synth.rot_x(np.array(np.pi)) @ synth.rot_z(np.array(np.pi / 2))
+    T_body_imu = np.eye(4)
+    T_body_imu[:3, :3] = R_imu_body.T
+    lag = 30_000_000
+    pipe = LioPipeline(_config(traj, T_body_imu=T_body_imu, time_offset_lidar_to_imu_ns=lag))
+    res, truth = synth.run_pipeline(
+        pipe, world, traj, 0.3, 2.5, n_cols=600, lidar_clock_lag_ns=lag, R_imu_body=R_imu_body
+    )
+    assert len(res) >= 20, dict(pipe.stats)
+    e = ate(np.array([r.T_map_body for r in res]), np.array(truth))
+    assert e.rmse_m <= 0.05, f"ATE {e.rmse_m:.3f} m with clock offset and rotated IMU"
+    assert e.rot_max_rad <= np.deg2rad(1.0), f"rotation error {np.rad2deg(e.rot_max_rad):.2f} deg"
