@@ -302,9 +302,7 @@ class Px4LikeAutopilot:
         self.mode_log: list[tuple[float, FlightMode, np.ndarray]] = [(sim.time_s, self.mode, sim.pos.copy())]
         self.statustext: collections.deque[tuple[int, str]] = collections.deque(maxlen=32)
         est = sim.estimate()
-        self.home_map_m = np.array(
-            [est.position_map_m[0], est.position_map_m[1], est.position_map_m[2] - sim.params.gear_height_m]
-        )
+        self.home_map_m = est.position_map_m.copy()  # vehicle origin at rest, as PX4's home
         self.home_set_s = sim.time_s
         self.cruise_speed_m_s = math.nan
         self._sp_times: collections.deque[float] = collections.deque(maxlen=8)
@@ -403,7 +401,7 @@ class Px4LikeAutopilot:
             self._armed_since = now_s
             self._took_off_since_arming = False
             pos, _ = self._est()
-            self.home_map_m = np.array([pos[0], pos[1], pos[2] - self.sim.params.gear_height_m])
+            self.home_map_m = pos.copy()
             self.home_set_s = now_s
             self._hold_here(now_s)
             self.events_changed = True
