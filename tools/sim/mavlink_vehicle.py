@@ -577,7 +577,10 @@ class Px4LikeAutopilot:
         sim, p = self.sim, self.params
         pos, vel = self._est()
         cruise = self.cruise_speed_m_s if math.isfinite(self.cruise_speed_m_s) else p["MPC_XY_CRUISE"]
-        if self.mode is FlightMode.HOLD:
+        if self.mode is FlightMode.HOLD and self.landed:
+            # landed in hold: stay on the ground at idle (no hopping on estimate drift)
+            sim.set_setpoint(Setpoint(velocity_map_m_s=np.array([0.0, 0.0, -0.5])))
+        elif self.mode is FlightMode.HOLD:
             sim.set_setpoint(
                 Setpoint(
                     position_map_m=self._target_map_m.copy(),

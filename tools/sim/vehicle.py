@@ -335,14 +335,14 @@ class WindModel:
         mean_map_m_s=(0.0, 0.0, 0.0),
         gust_std_m_s=(0.0, 0.0, 0.0),
         gust_tau_s: float = 2.0,
-        seed: int = 0,
+        seed: int | np.random.Generator = 0,
     ) -> None:
         self.mean_map_m_s = np.asarray(mean_map_m_s, dtype=float).reshape(3)
         self.gust_std_m_s = np.broadcast_to(np.asarray(gust_std_m_s, dtype=float), (3,)).copy()
         if gust_tau_s <= 0.0 or not np.all(np.isfinite(self.mean_map_m_s)):
             raise VehicleInputError("wind: gust_tau_s must be > 0 and the mean finite")
         self.gust_tau_s = float(gust_tau_s)
-        self._rng = np.random.default_rng(seed)
+        self._rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         # start in the stationary distribution
         self._gust = self._rng.standard_normal(3) * self.gust_std_m_s
 
@@ -420,6 +420,10 @@ class ControlOutput:
 
 class PositionController:
     """P position -> velocity setpoint, PID velocity -> acceleration, thrust vector with limits."""
+
+    # Landed, the motors stay at idle unless the setpoint asks to climb faster than this (PX4's
+    # takeoff detection), so estimate noise cannot make a landed vehicle hop.
+    TAKEOFF_CLIMB_THRESHOLD_M_S = 0.3
 
     def __init__(self, params: MultirotorParams, gains: ControllerGains) -> None:
         self.p = params
@@ -506,7 +510,7 @@ class PositionController:
         # Ground idle: landed and not asked to climb -> motors idle, integrators reset.
         if (
             on_ground
-            and climb_demand_m_s <= 0.15
+            and climb_demand_m_s <= self.TAKEOFF_CLIMB_THRESHOLD_M_S
             and not (math.isfinite(sp.accel_map_m_s2[2]) and sp.accel_map_m_s2[2] > 0.0)
         ):
             self.vel_int[:] = 0.0
@@ -567,7 +571,7 @@ class MultirotorSim:
     ground_height: callable (x_m, y_m) -> terrain z_m in map frame.
     initial_xy_map_m: shape (2,), m, map; the vehicle starts at rest on the ground there.
     initial_yaw_rad: map yaw (from east, CCW).
-    seed: seeds the estimator noise (the wind has its own seed).
+    seed: an int or a ``numpy.random.Generator`` for the estimator noise (the wind has its own).
     """
 
     def __init__(
@@ -577,7 +581,7 @@ class MultirotorSim:
         gains: ControllerGains | None = None,
         gnss: GnssNoise | None = None,
         wind: WindSource | None = None,
-        seed: int = 0,
+        seed: int | np.random.Generator = 0,
         initial_xy_map_m=(0.0, 0.0),
         initial_yaw_rad: float = 0.0,
     ) -> None:
@@ -585,7 +589,7 @@ class MultirotorSim:
         self.gains = gains or ControllerGains()
         self.ground_height = ground_height
         self.wind = wind if wind is not None else _NoWind()
-        self._rng = np.random.default_rng(seed)
+        self._rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         self.estimator = GnssLikeEstimator(gnss or GnssNoise(), self._rng)
         self.controller = PositionController(self.params, self.gains)
 

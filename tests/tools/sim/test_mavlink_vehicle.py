@@ -164,6 +164,19 @@ def test_autopilot_takeoff_hold_land_and_landed_states():
     assert td.vertical_velocity_m_s == pytest.approx(-ap.params["MPC_LAND_SPEED"], abs=0.15)
 
 
+def test_armed_on_ground_in_hold_does_not_hop_on_estimate_drift_and_auto_disarms():
+    noise = GnssNoise(pos_random_walk_m_sqrt_s=(0.1, 0.1, 0.2), pos_white_m=(0.05, 0.05, 0.1))
+    sim = MultirotorSim(lambda x, y: 0.0, gnss=noise, seed=4)
+    ap = Px4LikeAutopilot(sim, GeoReference(), {"COM_DISARM_PRFLT": 0.0})
+    ap.arm(True, False, 0.0)
+    fly(sim, ap, 30.0)
+    assert ap.armed and sim.on_ground and not sim.touchdowns, "a landed vehicle must not take off by itself"
+    assert ap.landed_state == M.MAV_LANDED_STATE_ON_GROUND
+    ap.set_param("COM_DISARM_PRFLT", 2.0)
+    fly(sim, ap, 2.1)
+    assert not ap.armed, "no takeoff within COM_DISARM_PRFLT after arming must disarm"
+
+
 def test_offboard_needs_a_setpoint_stream_above_2hz():
     sim, ap = make_autopilot()
     ap.arm(True, False, 0.0)
@@ -644,3 +657,36 @@ def test_threaded_server_runs_in_real_time_and_feeds_step_callback():
         n = len(truths)
     assert n == pytest.approx(elapsed * 250, rel=0.15), f"{n} steps in {elapsed:.2f} s"
     assert np.allclose(np.diff(truths), DT)
+
+
+def test_main_runs_standalone_and_talks_mavlink():
+    gcs_port = free_udp_port()
+    bind_port = free_udp_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tools.sim.mavlink_vehicle",
+            "--target-port",
+            str(gcs_port),
+            "--bind-port",
+            str(bind_port),
+            "--duration",
+            "4",
+            "--perfect-gnss",
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    gcs = RawGcs(gcs_port, bind_port)
+    try:
+        hb = gcs.wait_for("HEARTBEAT", timeout_s=3.5)
+        assert hb.autopilot == M.MAV_AUTOPILOT_PX4
+        gcs.send(gcs.mav.param_request_read_encode(1, 1, b"MIS_TAKEOFF_ALT", -1))
+        assert gcs.wait_for("PARAM_VALUE").param_value == pytest.approx(2.5)
+    finally:
+        gcs.close()
+        out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err[-2000:]
