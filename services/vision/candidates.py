@@ -92,7 +92,9 @@ def ground_pixel_area_m2(K: np.ndarray, altitude_m: float) -> float:
 
 def _check_inputs(labels, K, altitude_m) -> np.ndarray | None:
     if not isinstance(labels, np.ndarray) or labels.ndim != 2:
-        raise CandidateInputError(f"labels must be a 2-D array, got {getattr(labels, 'shape', type(labels).__name__)}")
+        raise CandidateInputError(
+            f"labels must be a 2-D array, got {getattr(labels, 'shape', type(labels).__name__)}"
+        )
     if labels.size == 0:
         raise CandidateInputError("labels image is empty")
     if labels.dtype != np.uint8:
@@ -101,7 +103,9 @@ def _check_inputs(labels, K, altitude_m) -> np.ndarray | None:
         return None
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise CandidateInputError(f"K must be a finite (3, 3) intrinsics matrix with fx, fy > 0, got {K.tolist()}")
+        raise CandidateInputError(
+            f"K must be a finite (3, 3) intrinsics matrix with fx, fy > 0, got {K.tolist()}"
+        )
     if not np.isfinite(altitude_m) or altitude_m <= 0:
         raise CandidateInputError(f"altitude_m must be positive and finite, got {altitude_m}")
     return K
@@ -154,7 +158,10 @@ def extract_candidates(
             area_m2 = area * px_m2 if px_m2 is not None else None
             if min_area_m2 is not None and area_m2 is not None and area_m2 < min_area_m2:
                 continue
-            x, y, bw, bh = (int(stats[j, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+            x, y, bw, bh = (
+                int(stats[j, k])
+                for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT)
+            )
             region = (comp[y : y + bh, x : x + bw] == j).astype(np.uint8)
             contours, _ = cv2.findContours(region, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
             pts = np.concatenate(contours, axis=0).reshape(-1, 2).astype(np.float32) + np.float32([x, y])
@@ -192,7 +199,9 @@ def extract_candidates(
                     _rank=rank,
                 )
             )
-    found.sort(key=lambda c: (-c["score"], c["_rank"], -c["area_px"], c["centroid_px"][1], c["centroid_px"][0]))
+    found.sort(
+        key=lambda c: (-c["score"], c["_rank"], -c["area_px"], c["centroid_px"][1], c["centroid_px"][0])
+    )
     if max_candidates is not None:
         found = found[: max(0, int(max_candidates))]
     out = []

@@ -113,7 +113,9 @@ class ModelContract:
         try:
             version = int(meta["contract_version"])
         except ValueError as e:
-            raise ModelContractError(f"{source}: contract_version {meta['contract_version']!r} is not an int") from e
+            raise ModelContractError(
+                f"{source}: contract_version {meta['contract_version']!r} is not an int"
+            ) from e
         if version != CONTRACT_VERSION:
             raise ModelContractError(
                 f"{source}: model contract version {version}, this software reads {CONTRACT_VERSION}"
@@ -125,14 +127,20 @@ class ModelContract:
             try:
                 return json.loads(meta[key])
             except json.JSONDecodeError as e:
-                raise ModelContractError(f"{source}: metadata {key!r} is not valid JSON: {meta[key]!r}") from e
+                raise ModelContractError(
+                    f"{source}: metadata {key!r} is not valid JSON: {meta[key]!r}"
+                ) from e
 
         size = _json("input_size_hw")
-        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+        if not (
+            isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)
+        ):
             raise ModelContractError(f"{source}: input_size_hw must be [H, W] positive ints, got {size!r}")
         mean, std = _json("mean"), _json("std")
         for key, val in (("mean", mean), ("std", std)):
-            if not (isinstance(val, list) and len(val) == 3 and all(isinstance(v, (int, float)) for v in val)):
+            if not (
+                isinstance(val, list) and len(val) == 3 and all(isinstance(v, (int, float)) for v in val)
+            ):
                 raise ModelContractError(f"{source}: {key} must be 3 numbers, got {val!r}")
         if any(s <= 0 for s in std):
             raise ModelContractError(f"{source}: std must be positive, got {std!r}")
@@ -188,7 +196,9 @@ def resolve_providers(requested: Sequence[ProviderSpec], available: Sequence[str
         if name in available:
             chosen.append(tuple(p) if isinstance(p, list) else p)
         else:
-            logger.info("onnxruntime provider %s not available here (have %s); skipped", name, list(available))
+            logger.info(
+                "onnxruntime provider %s not available here (have %s); skipped", name, list(available)
+            )
     names = [p[0] if isinstance(p, tuple) else p for p in chosen]
     if "CPUExecutionProvider" not in names:
         if not chosen:
@@ -228,7 +238,9 @@ class Segmenter:
             raise ImportError("Segmenter needs onnxruntime: pip install 'lars-uav[vision]'") from e
         path = Path(model_path)
         if not path.is_file():
-            raise FileNotFoundError(f"segmentation model not found: {path} (export one with tools/train/export.py)")
+            raise FileNotFoundError(
+                f"segmentation model not found: {path} (export one with tools/train/export.py)"
+            )
         chosen = resolve_providers(list(providers), ort.get_available_providers())
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(intra_op_threads)
@@ -273,7 +285,9 @@ class Segmenter:
         elif OUTPUT_LOGITS in names:
             self._output_names = [OUTPUT_LOGITS]
         else:
-            raise ModelContractError(f"{path}: outputs {names} have neither {OUTPUT_LABELS!r} nor {OUTPUT_LOGITS!r}")
+            raise ModelContractError(
+                f"{path}: outputs {names} have neither {OUTPUT_LABELS!r} nor {OUTPUT_LOGITS!r}"
+            )
 
     @property
     def input_size_hw(self) -> tuple[int, int]:
@@ -313,7 +327,9 @@ class Segmenter:
             labels = logits.argmax(axis=0).astype(np.uint8)
             conf = None
             if want_confidence:  # max soft-max probability = 1 / sum(exp(l - l_max))
-                conf = (1.0 / np.exp(logits - logits.max(axis=0, keepdims=True)).sum(axis=0)).astype(np.float32)
+                conf = (1.0 / np.exp(logits - logits.max(axis=0, keepdims=True)).sum(axis=0)).astype(
+                    np.float32
+                )
             return labels, conf
         labels = out[0][0].astype(np.uint8, copy=False)
         return labels, (out[1][0] if len(out) > 1 else None)

@@ -183,7 +183,9 @@ def read_class_map(path: Path) -> dict[str, str]:
                 mapping[src] = dst
     for src, dst in mapping.items():
         if dst not in CLASS_INDEX and dst.lower() != "ignore":
-            raise DatasetError(f"{path}: {src!r} maps to {dst!r}, which is none of {list(CLASS_NAMES)} or 'ignore'")
+            raise DatasetError(
+                f"{path}: {src!r} maps to {dst!r}, which is none of {list(CLASS_NAMES)} or 'ignore'"
+            )
     return mapping
 
 
@@ -255,18 +257,26 @@ class AugmentConfig:
 
     def __post_init__(self) -> None:
         if not 0 < self.scale_min <= self.scale_max:
-            raise ValueError(f"augment: need 0 < scale_min <= scale_max, got {self.scale_min}, {self.scale_max}")
+            raise ValueError(
+                f"augment: need 0 < scale_min <= scale_max, got {self.scale_min}, {self.scale_max}"
+            )
         if self.channel_noise_std < 0 or self.pixel_noise_std < 0 or not 0 <= self.brightness < 1:
             raise ValueError("augment: noise sigmas must be >= 0 and brightness in [0, 1)")
 
 
-def resize_to(image: np.ndarray, label: np.ndarray, size_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Resize image (linear) and label (nearest) to size_hw = (h, w)."""
+def resize_to(
+    image: np.ndarray, label: np.ndarray, size_hw: tuple[int, int], area: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Resize image and label (nearest) to size_hw = (h, w).
+
+    The image is resized bilinearly, as the segmenter does at run time (cv2 INTER_LINEAR),
+    so training views look like run-time inputs; ``area`` uses INTER_AREA (for the one-off
+    shrink of very large source images when they are loaded).
+    """
     h, w = size_hw
     if image.shape[:2] == (h, w):
         return image, label
-    shrink = h * w < image.shape[0] * image.shape[1]
-    image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if area else cv2.INTER_LINEAR)
     label = cv2.resize(label, (w, h), interpolation=cv2.INTER_NEAREST)
     return image, label
 
@@ -288,8 +298,12 @@ def augment_pair(
     ph, pw = max(0, ch - th), max(0, cw - tw)
     if ph or pw:
         top, left = int(rng.integers(0, ph + 1)), int(rng.integers(0, pw + 1))
-        image = cv2.copyMakeBorder(image, top, ph - top, left, pw - left, cv2.BORDER_CONSTANT, value=(124, 116, 104))
-        label = cv2.copyMakeBorder(label, top, ph - top, left, pw - left, cv2.BORDER_CONSTANT, value=IGNORE_INDEX)
+        image = cv2.copyMakeBorder(
+            image, top, ph - top, left, pw - left, cv2.BORDER_CONSTANT, value=(124, 116, 104)
+        )
+        label = cv2.copyMakeBorder(
+            label, top, ph - top, left, pw - left, cv2.BORDER_CONSTANT, value=IGNORE_INDEX
+        )
     y0 = int(rng.integers(0, image.shape[0] - ch + 1))
     x0 = int(rng.integers(0, image.shape[1] - cw + 1))
     image, label = image[y0 : y0 + ch, x0 : x0 + cw], label[y0 : y0 + ch, x0 : x0 + cw]
@@ -351,13 +365,15 @@ class SegmentationDataset(Dataset):
         img_path, mask_path = self.pairs[i]
         image, label = read_rgb(img_path), self.decoder(mask_path)
         if image.shape[:2] != label.shape[:2]:
-            raise DatasetError(f"{img_path} is {image.shape[:2]} but its mask {mask_path} is {label.shape[:2]}")
+            raise DatasetError(
+                f"{img_path} is {image.shape[:2]} but its mask {mask_path} is {label.shape[:2]}"
+            )
         if self.void_as_ignore:
             label = np.where(label == VOID, np.uint8(IGNORE_INDEX), label)
         smax = self.augment.scale_max if self.augment else 1.0
         lim_h, lim_w = int(np.ceil(self.crop_hw[0] * smax)), int(np.ceil(self.crop_hw[1] * smax))
-        if image.shape[0] > lim_h and image.shape[1] > lim_w:  # never upsample here
-            image, label = resize_to(image, label, (lim_h, lim_w))
+        if image.shape[0] > lim_h and image.shape[1] > lim_w:  # shrink large sources once, never enlarge
+            image, label = resize_to(image, label, (lim_h, lim_w), area=True)
         if self._cache is not None:
             self._cache[i] = (image, label)
         return image, label
@@ -434,7 +450,10 @@ def write_synthetic_sim_dataset(root: Path, n: int, size_hw: tuple[int, int], se
             cls = int(rng.integers(0, NUM_CLASSES))
             y0, x0 = int(rng.integers(0, h)), int(rng.integers(0, w))
             if rng.random() < 0.5:
-                y1, x1 = min(h, y0 + int(rng.integers(h // 8, h // 2))), min(w, x0 + int(rng.integers(w // 8, w // 2)))
+                y1, x1 = (
+                    min(h, y0 + int(rng.integers(h // 8, h // 2))),
+                    min(w, x0 + int(rng.integers(w // 8, w // 2))),
+                )
                 label[y0:y1, x0:x1] = cls
             else:
                 cv2.circle(label, (x0, y0), int(rng.integers(min(h, w) // 10, min(h, w) // 4)), cls, -1)
@@ -443,5 +462,9 @@ def write_synthetic_sim_dataset(root: Path, n: int, size_hw: tuple[int, int], se
         image = np.clip(image, 0, 255).astype(np.uint8)
         cv2.imwrite(str(root / "images" / f"{k:05d}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
         cv2.imwrite(str(root / "labels" / f"{k:05d}.png"), label)
-    (root / "meta.json").write_text(json.dumps({"generator": "write_synthetic_sim_dataset", "count": n, "size_hw": list(size_hw), "seed": seed}))
+    (root / "meta.json").write_text(
+        json.dumps(
+            {"generator": "write_synthetic_sim_dataset", "count": n, "size_hw": list(size_hw), "seed": seed}
+        )
+    )
     return root

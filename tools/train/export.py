@@ -5,14 +5,25 @@ Usage::
     python -m tools.train.export runs/NAME/checkpoints/best.pt runs/NAME/model.onnx \\
         [--input-size 512 1024] [--confidence] [--format uint8|float32] [--output labels|logits]
 
-Graph (default, chosen after measuring, see the report in BENCHMARKS / the helper report):
-input ``image`` uint8 (1, H, W, 3) RGB; the cast, the normalisation ``(x/255 - mean)/std``
-and the NHWC -> NCHW transpose run inside the graph; the logits are upsampled to (H, W)
-and reduced by ArgMax in the graph, so the outputs are ``labels`` uint8 (1, H, W) and, with
-``with_confidence``, ``confidence`` float32 (1, H, W), the soft-max probability of the chosen
-class (``1 / sum(exp(l - max l))``). The service then only resizes. The float32 NCHW
-input / logits output form (``--format float32 --output logits``) is kept for comparing
-numerics with torch and timing.
+Graph (default, chosen after measuring): input ``image`` uint8 (1, H, W, 3) RGB; the cast,
+the normalisation ``(x/255 - mean)/std`` and the NHWC -> NCHW transpose run inside the
+graph; the logits are upsampled to (H, W) and reduced by ArgMax in the graph, so the output
+is ``labels`` uint8 (1, H, W), plus, with ``with_confidence``, ``confidence`` float32
+(1, H, W), the soft-max probability of the chosen class (``1 / sum(exp(l - max l))``). The
+service then only resizes. Measured with ``Segmenter.segment`` on a model-size frame,
+onnxruntime 1.32 CPU, 2 intra-op threads, on the shared 2-core Xeon (load ~2.3):
+
+=================================  ==============  ==============
+graph                              512x1024        1024x2048
+=================================  ==============  ==============
+float32 NCHW in, logits out (+np)  58 ms (min)     374 ms (min)
+uint8 NHWC in, labels out          37 ms           255 ms
+uint8 NHWC in, labels + confidence 54 ms           359 ms
+=================================  ==============  ==============
+
+so labels-in-graph is the default and confidence is opt-in (``--confidence``). The float32
+NCHW input / logits output form (``--format float32 --output logits``) is kept for comparing
+numerics with torch.
 
 Exporter: ``torch.onnx.export(..., dynamo=True)`` (torch.export + onnxscript), static
 shapes. The PPM's adaptive pooling is written as fixed pooling matrices (see
@@ -29,7 +40,9 @@ class_table_digest, outputs, model_version, opset, metrics, training_data) plus
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as _dt
+import io
 import logging
 import sys
 import warnings
@@ -64,8 +77,15 @@ class DeployWrapper(nn.Module):
     float32 (1, H, W)]); "logits": logits float32 (1, C, H, W).
     """
 
-    def __init__(self, net: nn.Module, mean: Sequence[float], std: Sequence[float], input_format: str = INPUT_UINT8_NHWC,
-                 output: str = OUTPUT_LABELS, with_confidence: bool = False):
+    def __init__(
+        self,
+        net: nn.Module,
+        mean: Sequence[float],
+        std: Sequence[float],
+        input_format: str = INPUT_UINT8_NHWC,
+        output: str = OUTPUT_LABELS,
+        with_confidence: bool = False,
+    ):
         super().__init__()
         self.net = net
         self.input_format = input_format
@@ -124,12 +144,22 @@ def export_onnx(
         outputs: tuple[str, ...] = (OUTPUT_LOGITS,)
     else:
         outputs = (OUTPUT_LABELS, OUTPUT_CONFIDENCE) if with_confidence else (OUTPUT_LABELS,)
-    with warnings.catch_warnings(), torch.no_grad():
+    noisy = [logging.getLogger(n) for n in ("onnx_ir", "onnxscript", "torch.onnx")]
+    levels = [lg.level for lg in noisy]
+    with warnings.catch_warnings(), torch.no_grad(), contextlib.redirect_stdout(io.StringIO()):
         warnings.simplefilter("ignore")
-        kwargs: dict[str, Any] = dict(input_names=[input_name], output_names=list(outputs), opset_version=opset, dynamo=dynamo)
+        for lg in noisy:
+            lg.setLevel(logging.ERROR)
+        kwargs: dict[str, Any] = dict(
+            input_names=[input_name], output_names=list(outputs), opset_version=opset, dynamo=dynamo
+        )
         if dynamo:
             kwargs.update(external_data=False, verbose=False)
-        torch.onnx.export(wrapper, (example,), str(path), **kwargs)
+        try:
+            torch.onnx.export(wrapper, (example,), str(path), **kwargs)
+        finally:
+            for lg, lv in zip(noisy, levels, strict=True):
+                lg.setLevel(lv)
     contract = ModelContract(
         input_size_hw=(h, w),
         class_names=tuple(CLASS_NAMES),
@@ -201,21 +231,38 @@ def export_checkpoint(
     net, state = load_checkpoint_model(ckpt_path)
     cfg = state.get("config", {})
     size = input_size_hw or tuple(cfg.get("model", {}).get("input_size_hw", (384, 640)))
-    version = model_version or cfg.get("model", {}).get("version") or f"{cfg.get('experiment', 'fastscnn')}-it{state.get('iteration', 0)}"
+    version = (
+        model_version
+        or cfg.get("model", {}).get("version")
+        or f"{cfg.get('experiment', 'fastscnn')}-it{state.get('iteration', 0)}"
+    )
     data = dict(state.get("data") or {})
     data["iterations"] = state.get("iteration")
     data["train_time_s"] = round(float(state.get("train_time_s", 0.0)), 1)
-    return export_onnx(net, onnx_path, size, input_format=input_format, output=output, with_confidence=with_confidence,
-                       model_version=version, metrics=_metrics_summary(state.get("best_metrics") or state.get("last_metrics")),
-                       training_data=data, opset=opset)
+    return export_onnx(
+        net,
+        onnx_path,
+        size,
+        input_format=input_format,
+        output=output,
+        with_confidence=with_confidence,
+        model_version=version,
+        metrics=_metrics_summary(state.get("best_metrics") or state.get("last_metrics")),
+        training_data=data,
+        opset=opset,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.train.export", description="Fast-SCNN checkpoint -> ONNX with contract")
+    p = argparse.ArgumentParser(
+        prog="python -m tools.train.export", description="Fast-SCNN checkpoint -> ONNX with contract"
+    )
     p.add_argument("checkpoint", type=Path)
     p.add_argument("onnx", type=Path)
     p.add_argument("--input-size", type=int, nargs=2, metavar=("H", "W"), default=None)
-    p.add_argument("--confidence", action="store_true", help="also output the soft-max confidence of each label")
+    p.add_argument(
+        "--confidence", action="store_true", help="also output the soft-max confidence of each label"
+    )
     p.add_argument("--format", choices=("uint8", "float32"), default="uint8")
     p.add_argument("--output", choices=(OUTPUT_LABELS, OUTPUT_LOGITS), default=OUTPUT_LABELS)
     p.add_argument("--opset", type=int, default=DEFAULT_OPSET)
@@ -224,9 +271,14 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         contract = export_checkpoint(
-            args.checkpoint, args.onnx, tuple(args.input_size) if args.input_size else None,
-            with_confidence=args.confidence, opset=args.opset, model_version=args.version,
-            input_format=INPUT_UINT8_NHWC if args.format == "uint8" else INPUT_FLOAT32_NCHW, output=args.output,
+            args.checkpoint,
+            args.onnx,
+            tuple(args.input_size) if args.input_size else None,
+            with_confidence=args.confidence,
+            opset=args.opset,
+            model_version=args.version,
+            input_format=INPUT_UINT8_NHWC if args.format == "uint8" else INPUT_FLOAT32_NCHW,
+            output=args.output,
         )
     except (FileNotFoundError, ValueError) as e:
         logger.error("%s", e)

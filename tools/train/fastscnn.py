@@ -175,7 +175,9 @@ class PyramidPooling(nn.Module):
 
 class LearningToDownsample(nn.Sequential):
     def __init__(self):
-        super().__init__(ConvBNReLU(3, 32, kernel=3, stride=2), DSConv(32, 48, stride=2), DSConv(48, 64, stride=2))
+        super().__init__(
+            ConvBNReLU(3, 32, kernel=3, stride=2), DSConv(32, 48, stride=2), DSConv(48, 64, stride=2)
+        )
 
 
 class GlobalFeatureExtractor(nn.Module):

@@ -149,13 +149,21 @@ class Config:
     augment: ds.AugmentConfig = field(default_factory=ds.AugmentConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
 
-    SECTIONS = {"data": DataConfig, "model": ModelConfig, "train": TrainConfig, "augment": ds.AugmentConfig, "export": ExportConfig}
+    SECTIONS = {
+        "data": DataConfig,
+        "model": ModelConfig,
+        "train": TrainConfig,
+        "augment": ds.AugmentConfig,
+        "export": ExportConfig,
+    }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Config:
         unknown = sorted(set(data) - set(cls.SECTIONS) - {"experiment"})
         if unknown:
-            raise ConfigError(f"unknown top-level key(s): {unknown}; known: experiment, {sorted(cls.SECTIONS)}")
+            raise ConfigError(
+                f"unknown top-level key(s): {unknown}; known: experiment, {sorted(cls.SECTIONS)}"
+            )
         kwargs: dict[str, Any] = {k: _from_dict(c, data.get(k, {}), k) for k, c in cls.SECTIONS.items()}
         return cls(experiment=str(data.get("experiment", "fastscnn")), **kwargs)
 
@@ -197,7 +205,9 @@ def load_config(path: str | Path, overrides: list[str] = ()) -> Config:
 # --------------------------------------------------------------------------- data
 
 
-def build_datasets(cfg: Config) -> tuple[ds.SegmentationDataset, ds.SegmentationDataset | None, dict[str, Any]]:
+def build_datasets(
+    cfg: Config,
+) -> tuple[ds.SegmentationDataset, ds.SegmentationDataset | None, dict[str, Any]]:
     """Train and validation datasets and a data summary for the model card."""
     d = cfg.data
     if not d.root:
@@ -223,7 +233,14 @@ def build_datasets(cfg: Config) -> tuple[ds.SegmentationDataset, ds.Segmentation
     else:
         train_pairs, val_pairs = ds.split_pairs(pairs, d.val_fraction, cfg.train.seed)
     hw = tuple(cfg.model.input_size_hw)
-    common = dict(decoder=decoder, crop_hw=hw, mean=DEFAULT_MEAN, std=DEFAULT_STD, void_as_ignore=d.void_as_ignore, cache=d.cache)
+    common = dict(
+        decoder=decoder,
+        crop_hw=hw,
+        mean=DEFAULT_MEAN,
+        std=DEFAULT_STD,
+        void_as_ignore=d.void_as_ignore,
+        cache=d.cache,
+    )
     train_ds = ds.SegmentationDataset(train_pairs, augment=cfg.augment, seed=cfg.train.seed, **common)
     val_ds = ds.SegmentationDataset(val_pairs, augment=None, **common) if val_pairs else None
     summary = {
@@ -259,7 +276,9 @@ class EpochSampler(Sampler[int]):
 # --------------------------------------------------------------------------- metrics
 
 
-def confusion_matrix(pred: torch.Tensor, target: torch.Tensor, num_classes: int = NUM_CLASSES) -> torch.Tensor:
+def confusion_matrix(
+    pred: torch.Tensor, target: torch.Tensor, num_classes: int = NUM_CLASSES
+) -> torch.Tensor:
     """(C, C) int64 counts, rows = ground truth, columns = prediction; ignore pixels skipped."""
     keep = target != ds.IGNORE_INDEX
     idx = target[keep].to(torch.int64) * num_classes + pred[keep].to(torch.int64)
@@ -338,7 +357,9 @@ def machine_info() -> dict[str, Any]:
 
 def git_commit() -> str | None:
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5)
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5
+        )
         return out.stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
@@ -362,15 +383,21 @@ def write_model_card(out_dir: Path, card: dict[str, Any]) -> None:
         f"- Finished: {card['finished_at']}, git {card.get('git_commit')}",
         f"- ONNX: {card.get('onnx') or 'not exported'}",
         "",
-        "## Validation metrics" + (f" (epoch {card.get('best_epoch')})" if card.get("best_epoch") is not None else ""),
+        "## Validation metrics"
+        + (f" (epoch {card.get('best_epoch')})" if card.get("best_epoch") is not None else ""),
         "",
     ]
     if m:
-        lines += [f"mIoU **{m['miou']:.4f}**, pixel accuracy {m['pixel_accuracy']:.4f}, loss {m['loss']:.4f}", ""]
+        lines += [
+            f"mIoU **{m['miou']:.4f}**, pixel accuracy {m['pixel_accuracy']:.4f}, loss {m['loss']:.4f}",
+            "",
+        ]
         lines += ["| class | IoU | GT pixel fraction |", "|---|---|---|"]
         for name in card["class_names"]:
             v = m["iou"].get(name)
-            lines.append(f"| {name} | {'-' if v is None else f'{v:.4f}'} | {m['gt_pixel_fraction'].get(name, 0):.4f} |")
+            lines.append(
+                f"| {name} | {'-' if v is None else f'{v:.4f}'} | {m['gt_pixel_fraction'].get(name, 0):.4f} |"
+            )
     else:
         lines.append("No validation split.")
     lines += ["", "## Config", "", "```json", json.dumps(card["config"], indent=2), "```", ""]
@@ -386,7 +413,9 @@ def save_checkpoint(path: Path, **state: Any) -> None:
     os.replace(tmp, path)
 
 
-def train(cfg: Config, out_dir: Path, resume: Path | None = None, max_iters: int | None = None) -> dict[str, Any]:
+def train(
+    cfg: Config, out_dir: Path, resume: Path | None = None, max_iters: int | None = None
+) -> dict[str, Any]:
     """Run the training; returns the model card dict (also written to out_dir)."""
     t_start = time.monotonic()
     torch.set_num_threads(cfg.train.num_threads)
@@ -406,14 +435,24 @@ def train(cfg: Config, out_dir: Path, resume: Path | None = None, max_iters: int
     if max_iters:
         total = min(total, max_iters)
     sampler = EpochSampler(len(train_ds), tc.seed)
-    loader = DataLoader(train_ds, batch_size=bs, sampler=sampler, num_workers=tc.num_workers, drop_last=True,
-                        persistent_workers=False)
+    loader = DataLoader(
+        train_ds,
+        batch_size=bs,
+        sampler=sampler,
+        num_workers=tc.num_workers,
+        drop_last=True,
+        persistent_workers=False,
+    )
     val_loader = (
-        DataLoader(val_ds, batch_size=max(1, min(bs, 8)), shuffle=False, num_workers=tc.num_workers) if val_ds else None
+        DataLoader(val_ds, batch_size=max(1, min(bs, 8)), shuffle=False, num_workers=tc.num_workers)
+        if val_ds
+        else None
     )
 
     model = FastSCNN(NUM_CLASSES, dropout=cfg.model.dropout)
-    opt = torch.optim.SGD(model.parameters(), lr=tc.lr, momentum=tc.momentum, weight_decay=tc.weight_decay, nesterov=tc.nesterov)
+    opt = torch.optim.SGD(
+        model.parameters(), lr=tc.lr, momentum=tc.momentum, weight_decay=tc.weight_decay, nesterov=tc.nesterov
+    )
     criterion = nn.CrossEntropyLoss(ignore_index=ds.IGNORE_INDEX)
     it, epoch, pos, best_miou, best_epoch, best_metrics, elapsed_before = 0, 0, 0, -1.0, None, None, 0.0
     loss_history: list[float] = []
@@ -426,18 +465,38 @@ def train(cfg: Config, out_dir: Path, resume: Path | None = None, max_iters: int
         elapsed_before = state.get("train_time_s", 0.0)
         loss_history = state.get("loss_history", [])
         logger.info("resumed %s at iteration %d (epoch %d, batch %d)", resume, it, epoch, pos)
-    logger.info("Fast-SCNN %d params; %d train / %d val images; %d iters (%d per epoch), batch %d",
-                count_parameters(model), len(train_ds), len(val_ds) if val_ds else 0, total, iters_per_epoch, bs)
+    logger.info(
+        "Fast-SCNN %d params; %d train / %d val images; %d iters (%d per epoch), batch %d",
+        count_parameters(model),
+        len(train_ds),
+        len(val_ds) if val_ds else 0,
+        total,
+        iters_per_epoch,
+        bs,
+    )
 
     def state_dict(last_metrics=None) -> dict[str, Any]:
-        return dict(model=model.state_dict(), optimizer=opt.state_dict(), iteration=it, epoch=epoch, pos_in_epoch=pos,
-                    best_miou=best_miou, best_epoch=best_epoch, best_metrics=best_metrics, config=cfg.to_dict(),
-                    train_time_s=elapsed_before + (time.monotonic() - t_start), loss_history=loss_history,
-                    last_metrics=last_metrics, data=data_summary)
+        return dict(
+            model=model.state_dict(),
+            optimizer=opt.state_dict(),
+            iteration=it,
+            epoch=epoch,
+            pos_in_epoch=pos,
+            best_miou=best_miou,
+            best_epoch=best_epoch,
+            best_metrics=best_metrics,
+            config=cfg.to_dict(),
+            train_time_s=elapsed_before + (time.monotonic() - t_start),
+            loss_history=loss_history,
+            last_metrics=last_metrics,
+            data=data_summary,
+        )
 
     from tqdm import tqdm
 
-    bar = tqdm(total=total, initial=it, disable=not tc.progress, unit="it", dynamic_ncols=True, file=sys.stderr)
+    bar = tqdm(
+        total=total, initial=it, disable=not tc.progress, unit="it", dynamic_ncols=True, file=sys.stderr
+    )
     t_iter0, it0 = time.monotonic(), it
     last_metrics = None
     while it < total:
@@ -469,7 +528,13 @@ def train(cfg: Config, out_dir: Path, resume: Path | None = None, max_iters: int
             last_metrics.update(iteration=it, epoch=epoch)
             with (out_dir / "metrics.jsonl").open("a") as f:
                 f.write(json.dumps(last_metrics) + "\n")
-            logger.info("epoch %d it %d: val loss %.4f mIoU %.4f", epoch, it, last_metrics["loss"], last_metrics["miou"])
+            logger.info(
+                "epoch %d it %d: val loss %.4f mIoU %.4f",
+                epoch,
+                it,
+                last_metrics["loss"],
+                last_metrics["miou"],
+            )
             if last_metrics["miou"] > best_miou:
                 best_miou, best_epoch, best_metrics = last_metrics["miou"], epoch, last_metrics
                 save_checkpoint(ckpt_dir / "best.pt", **state_dict(last_metrics))
@@ -511,11 +576,19 @@ def train(cfg: Config, out_dir: Path, resume: Path | None = None, max_iters: int
         from tools.train.export import export_checkpoint
 
         onnx_path = out_dir / "model.onnx"
-        export_checkpoint(ckpt_dir / "best.pt", onnx_path, input_size_hw=tuple(cfg.export.input_size_hw or cfg.model.input_size_hw),
-                          with_confidence=cfg.export.with_confidence, opset=cfg.export.opset, model_version=version)
+        export_checkpoint(
+            ckpt_dir / "best.pt",
+            onnx_path,
+            input_size_hw=tuple(cfg.export.input_size_hw or cfg.model.input_size_hw),
+            with_confidence=cfg.export.with_confidence,
+            opset=cfg.export.opset,
+            model_version=version,
+        )
         card["onnx"] = onnx_path.name
     write_model_card(out_dir, card)
-    logger.info("done: %d iterations in %.0f s (%.3f s/iter); outputs in %s", it, train_time, s_per_iter, out_dir)
+    logger.info(
+        "done: %d iterations in %.0f s (%.3f s/iter); outputs in %s", it, train_time, s_per_iter, out_dir
+    )
     return card
 
 
@@ -523,12 +596,20 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m tools.train.seg_train", description=__doc__.split("\n")[0])
     p.add_argument("config", type=Path, help="training config TOML")
     p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<experiment>)")
-    p.add_argument("--resume", nargs="?", const="auto", default=None, help="checkpoint to resume (default <out>/checkpoints/last.pt)")
+    p.add_argument(
+        "--resume",
+        nargs="?",
+        const="auto",
+        default=None,
+        help="checkpoint to resume (default <out>/checkpoints/last.pt)",
+    )
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
     p.add_argument("--max-iters", type=int, default=None, help="stop after this many iterations (smoke runs)")
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     try:
         cfg = load_config(args.config, args.overrides)
         out = args.out or Path("runs") / cfg.experiment
@@ -542,7 +623,13 @@ def main(argv: list[str] | None = None) -> int:
         logger.error("%s", e)
         return 2
     m = card.get("metrics") or {}
-    logger.info("model %s: mIoU %s, %d iterations, %.0f s", card["model_version"], m.get("miou"), card["iterations"], card["train_time_s"])
+    logger.info(
+        "model %s: mIoU %s, %d iterations, %.0f s",
+        card["model_version"],
+        m.get("miou"),
+        card["iterations"],
+        card["train_time_s"],
+    )
     return 0
 
 

@@ -37,7 +37,9 @@ def test_regions_areas_centroids_and_ground_area():
     assert paved.area_m2 == pytest.approx(20000 * px_m2, rel=0.01), f"paved {paved.area_m2} m^2"
     # 200 px x 100 px at 40 m: (200*40/500) m x (100*40/400) m = 16 m x 10 m
     assert paved.area_m2 == pytest.approx(160.0, rel=0.01)
-    assert paved.centroid_offset_m == pytest.approx(((199.5 - CX) * alt / FX, (99.5 - CY) * alt / FY), rel=1e-6)
+    assert paved.centroid_offset_m == pytest.approx(
+        ((199.5 - CX) * alt / FX, (99.5 - CY) * alt / FY), rel=1e-6
+    )
     (rcx, rcy), (rw, rh), _ = paved.rotated_rect
     assert (rcx, rcy) == pytest.approx((199.5, 99.5), abs=0.6)
     assert sorted((rw, rh)) == pytest.approx([99, 199], abs=1.01)

@@ -24,8 +24,14 @@ H, W = 32, 48
 
 
 def _contract(**kw):
-    base = dict(input_size_hw=(H, W), class_names=CLASS_NAMES, class_table_digest=class_table_digest(),
-                mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225), model_version="toy-1")
+    base = dict(
+        input_size_hw=(H, W),
+        class_names=CLASS_NAMES,
+        class_table_digest=class_table_digest(),
+        mean=(0.485, 0.456, 0.406),
+        std=(0.229, 0.224, 0.225),
+        model_version="toy-1",
+    )
     base.update(kw)
     return ModelContract(**base)
 
@@ -40,10 +46,14 @@ def _toy_model(path, meta=None, shape=(1, H, W, 3)):
         helper.make_node("Cast", ["fl"], ["labels"], to=TensorProto.UINT8),
     ]
     graph = helper.make_graph(
-        nodes, "toy",
+        nodes,
+        "toy",
         [helper.make_tensor_value_info("image", TensorProto.UINT8, list(shape))],
         [helper.make_tensor_value_info("labels", TensorProto.UINT8, [shape[0], shape[1], shape[2]])],
-        initializer=[helper.make_tensor("axes", TensorProto.INT64, [1], [3]), helper.make_tensor("d", TensorProto.FLOAT, [], [32.0])],
+        initializer=[
+            helper.make_tensor("axes", TensorProto.INT64, [1], [3]),
+            helper.make_tensor("d", TensorProto.FLOAT, [], [32.0]),
+        ],
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
     model.ir_version = 9
@@ -62,7 +72,9 @@ def test_segment_runs_model_and_resizes_back(tmp_path):
     labels = seg.segment(img)
     want = (img.max(axis=2) // 32).astype(np.uint8)
     assert labels.dtype == np.uint8 and labels.shape == (H, W), f"{labels.dtype} {labels.shape}"
-    assert np.array_equal(labels, want), f"{int((labels != want).sum())} pixels differ from the model's function"
+    assert np.array_equal(labels, want), (
+        f"{int((labels != want).sum())} pixels differ from the model's function"
+    )
     # a frame of another size: resized in, labels resized back (nearest: values stay in the model's set)
     big = np.repeat(np.repeat(img, 4, axis=0), 4, axis=1)[:, :180]
     out = seg.segment(big)
@@ -131,7 +143,9 @@ def test_provider_resolution(caplog):
     opts = ("CUDAExecutionProvider", {"device_id": 0})
     assert resolve_providers([opts], avail) == [opts, "CPUExecutionProvider"]
     with caplog.at_level(logging.WARNING):
-        assert resolve_providers(["TensorrtExecutionProvider"], ["CPUExecutionProvider"]) == ["CPUExecutionProvider"]
+        assert resolve_providers(["TensorrtExecutionProvider"], ["CPUExecutionProvider"]) == [
+            "CPUExecutionProvider"
+        ]
     assert "using CPU" in caplog.text
 
 
@@ -162,7 +176,11 @@ def test_exported_fastscnn_output_shape_and_dtype(tmp_path):
     labels, conf = seg.segment_with_confidence(img)
     assert labels.shape == (120, 160) and labels.dtype == np.uint8, f"{labels.shape} {labels.dtype}"
     assert conf is not None and conf.shape == (120, 160) and conf.dtype == np.float32
-    assert labels.max() < len(CLASS_NAMES) and 1.0 / len(CLASS_NAMES) - 1e-4 <= conf.min() and conf.max() <= 1.0 + 1e-6
+    assert (
+        labels.max() < len(CLASS_NAMES)
+        and 1.0 / len(CLASS_NAMES) - 1e-4 <= conf.min()
+        and conf.max() <= 1.0 + 1e-6
+    )
     labels_l, conf_l = seg_logits.segment_with_confidence(img)
     agree = float((labels_l == labels).mean())
     assert agree > 0.999, f"uint8/labels graph and float/logits graph agree on only {agree:.4%}"

@@ -25,8 +25,15 @@ FOREIGN = [
     ("person", (255, 22, 96)),
     ("conflicting", (255, 0, 0)),
 ]
-MAP = {"paved-area": "paved", "grass": "grass", "gravel": "hard_land", "water": "water", "tree": "vegetation",
-       "person": "person", "conflicting": "ignore"}  # "unlabeled" left out -> unmapped policy
+MAP = {
+    "paved-area": "paved",
+    "grass": "grass",
+    "gravel": "hard_land",
+    "water": "water",
+    "tree": "vegetation",
+    "person": "person",
+    "conflicting": "ignore",
+}  # "unlabeled" left out -> unmapped policy
 
 
 def _write_colour_dataset(root, n=3, hw=(40, 60)):
@@ -69,10 +76,12 @@ def test_colour_dataset_with_class_map(tmp_path, fmt, unmapped):
     else:
         cmap = tmp_path / "map.csv"
         cmap.write_text("dataset_class,our_class\n" + "".join(f"{k},{v}\n" for k, v in MAP.items()))
-    dec = ds.ColourMaskDecoder(ds.read_class_dict(tmp_path / "class_dict.csv"), ds.read_class_map(cmap), unmapped)
+    dec = ds.ColourMaskDecoder(
+        ds.read_class_dict(tmp_path / "class_dict.csv"), ds.read_class_map(cmap), unmapped
+    )
     pairs = ds.pair_files(tmp_path / "imgs", tmp_path / "masks")
     assert [p[0].stem for p in pairs] == ["f0", "f1", "f2"], f"pairs {pairs}"
-    for (img_path, mask_path), idx in zip(pairs, truth, strict=True):
+    for (_img_path, mask_path), idx in zip(pairs, truth, strict=True):
         got = dec(mask_path)
         want = _expected(idx, unmapped)
         wrong = int((got != want).sum())
@@ -130,7 +139,9 @@ def test_augmentation_keeps_image_and_label_aligned():
         valid = lbl != ds.IGNORE_INDEX
         assert valid.mean() > 0.2, "augmented view is mostly padding"
         # compare away from class borders (linear image resize blends colours there)
-        interior = valid & (cv2.erode(lbl, np.ones((5, 5), np.uint8)) == cv2.dilate(lbl, np.ones((5, 5), np.uint8)))
+        interior = valid & (
+            cv2.erode(lbl, np.ones((5, 5), np.uint8)) == cv2.dilate(lbl, np.ones((5, 5), np.uint8))
+        )
         diff = np.abs(img[interior].astype(int) - lut[lbl[interior]].astype(int)).max(initial=0)
         assert diff <= 2, f"image colour differs from label colour by {diff} inside regions"
 
@@ -140,7 +151,9 @@ def test_flip_happens_about_half_the_time():
     label = np.zeros((64, 96), np.uint8)
     label[:, :20] = 2
     image = np.zeros((64, 96, 3), np.uint8)
-    cfg = ds.AugmentConfig(scale_min=1.0, scale_max=1.0, channel_noise_std=0, pixel_noise_std=0, brightness=0.0)
+    cfg = ds.AugmentConfig(
+        scale_min=1.0, scale_max=1.0, channel_noise_std=0, pixel_noise_std=0, brightness=0.0
+    )
     flipped = 0
     for _ in range(40):
         _, lbl = ds.augment_pair(image, label, (64, 96), cfg, rng)

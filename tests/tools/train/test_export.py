@@ -57,15 +57,22 @@ def test_uint8_labels_graph_matches_torch_and_carries_contract(tmp_path):
     hw = (192, 384)
     net = _random_net(2)
     path = tmp_path / "labels.onnx"
-    contract = export_onnx(net, path, hw, with_confidence=True, model_version="t-1", metrics={"miou": 0.5},
-                           training_data={"num_train": 3})
+    contract = export_onnx(
+        net,
+        path,
+        hw,
+        with_confidence=True,
+        model_version="t-1",
+        metrics={"miou": 0.5},
+        training_data={"num_train": 3},
+    )
     rng = np.random.default_rng(0)
     img = rng.integers(0, 256, (1, *hw, 3), dtype=np.uint8)
     sess = _session(path)
     labels, conf = sess.run(["labels", "confidence"], {"image": img})
-    x = (torch.from_numpy(img).permute(0, 3, 1, 2).float() / 255 - torch.tensor(DEFAULT_MEAN).view(1, 3, 1, 1)) / torch.tensor(
-        DEFAULT_STD
-    ).view(1, 3, 1, 1)
+    x = (
+        torch.from_numpy(img).permute(0, 3, 1, 2).float() / 255 - torch.tensor(DEFAULT_MEAN).view(1, 3, 1, 1)
+    ) / torch.tensor(DEFAULT_STD).view(1, 3, 1, 1)
     with torch.no_grad():
         logits = net(x)
     want_labels = logits.argmax(1).numpy()

@@ -32,7 +32,10 @@ def test_layer_output_shapes_at_512x1024():
         "classifier": net.classifier,
     }
     shapes = {}
-    hooks = [m.register_forward_hook(lambda _m, _i, o, k=k: shapes.__setitem__(k, tuple(o.shape))) for k, m in probes.items()]
+    hooks = [
+        m.register_forward_hook(lambda _m, _i, o, k=k: shapes.__setitem__(k, tuple(o.shape)))
+        for k, m in probes.items()
+    ]
     with torch.no_grad():
         out = net(torch.randn(1, 3, 512, 1024))
     for h in hooks:

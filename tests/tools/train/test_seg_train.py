@@ -51,14 +51,25 @@ def _config(tmp_path, root, onnx=False):
 
 def test_tiny_training_lowers_loss_and_writes_outputs(tmp_path, tiny_data):
     out = tmp_path / "run"
-    rc = seg_train.main([str(_config(tmp_path, tiny_data, onnx=True)), "--out", str(out), "--max-iters", "30",
-                         "--log-level", "WARNING"])
+    rc = seg_train.main(
+        [
+            str(_config(tmp_path, tiny_data, onnx=True)),
+            "--out",
+            str(out),
+            "--max-iters",
+            "30",
+            "--log-level",
+            "WARNING",
+        ]
+    )
     assert rc == 0, f"seg_train exited {rc}"
     card = json.loads((out / "model_card.json").read_text())
     losses = torch.load(out / "checkpoints" / "last.pt", weights_only=False)["loss_history"]
     assert len(losses) == 30, f"{len(losses)} losses recorded, expected 30"
     first, last = float(np.mean(losses[:5])), float(np.mean(losses[-5:]))
-    assert last < 0.8 * first, f"loss did not go down enough: first 5 mean {first:.3f}, last 5 mean {last:.3f}"
+    assert last < 0.8 * first, (
+        f"loss did not go down enough: first 5 mean {first:.3f}, last 5 mean {last:.3f}"
+    )
     assert card["iterations"] == 30 and card["model_version"] == "tiny-test"
     assert card["data"]["num_train"] == 8 and card["data"]["num_val"] == 2, card["data"]
     m = card["metrics"]
@@ -71,7 +82,11 @@ def test_tiny_training_lowers_loss_and_writes_outputs(tmp_path, tiny_data):
     # the exported model carries the run's contract
     import onnxruntime as ort
 
-    meta = ort.InferenceSession(str(out / "model.onnx"), providers=["CPUExecutionProvider"]).get_modelmeta().custom_metadata_map
+    meta = (
+        ort.InferenceSession(str(out / "model.onnx"), providers=["CPUExecutionProvider"])
+        .get_modelmeta()
+        .custom_metadata_map
+    )
     assert json.loads(meta["input_size_hw"]) == [64, 96] and meta["model_version"] == "tiny-test"
     assert json.loads(meta["metrics"])["miou"] == pytest.approx(m["miou"])
     assert json.loads(meta["training_data"])["num_train"] == 8
@@ -83,7 +98,12 @@ def test_resume_continues_from_last_checkpoint(tmp_path, tiny_data):
     assert seg_train.main([str(cfg), "--out", str(out), "--max-iters", "3", "--log-level", "WARNING"]) == 0
     first = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
     assert first["iteration"] == 3
-    assert seg_train.main([str(cfg), "--out", str(out), "--max-iters", "5", "--resume", "--log-level", "WARNING"]) == 0
+    assert (
+        seg_train.main(
+            [str(cfg), "--out", str(out), "--max-iters", "5", "--resume", "--log-level", "WARNING"]
+        )
+        == 0
+    )
     second = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
     assert second["iteration"] == 5, f"resumed run ended at iteration {second['iteration']}, expected 5"
     assert second["loss_history"][:3] == first["loss_history"], "resume lost the earlier loss history"
@@ -92,13 +112,13 @@ def test_resume_continues_from_last_checkpoint(tmp_path, tiny_data):
 
 def test_config_rejects_unknown_keys_and_bad_values(tmp_path, tiny_data):
     path = tmp_path / "bad.toml"
-    path.write_text('[train]\nlearning_rate = 0.1\n')
+    path.write_text("[train]\nlearning_rate = 0.1\n")
     with pytest.raises(seg_train.ConfigError, match="learning_rate"):
         seg_train.load_config(path)
-    path.write_text('[model]\ninput_size_hw = [100, 96]\n')
+    path.write_text("[model]\ninput_size_hw = [100, 96]\n")
     with pytest.raises(seg_train.ConfigError, match="multiples of 32"):
         seg_train.load_config(path)
-    cfg = seg_train.load_config(_config(tmp_path, tiny_data), ["train.lr=0.2", "train.schedule=\"cosine\""])
+    cfg = seg_train.load_config(_config(tmp_path, tiny_data), ["train.lr=0.2", 'train.schedule="cosine"'])
     assert cfg.train.lr == 0.2 and cfg.train.schedule == "cosine"
     assert seg_train.main([str(tmp_path / "missing.toml")]) == 2
 
@@ -111,7 +131,9 @@ def test_shipped_config_loads():
     for c in configs:
         cfg = seg_train.load_config(c)
         h, w = cfg.model.input_size_hw
-        assert c.stem == cfg.experiment and f"{h}x{w}" in c.stem, f"{c.name}: experiment {cfg.experiment}, size {h}x{w}"
+        assert c.stem == cfg.experiment and f"{h}x{w}" in c.stem, (
+            f"{c.name}: experiment {cfg.experiment}, size {h}x{w}"
+        )
 
 
 def test_lr_schedules():
