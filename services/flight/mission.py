@@ -1,0 +1,1364 @@
+"""The landing mission as a pure state machine: events in, commands out.
+
+No I/O, no clock: every event carries ``now_s`` (monotonic seconds, float) and the mission's
+clock is the latest of those. The service shell feeds bus and vehicle events to
+:meth:`Mission.handle` and executes the returned commands (vehicle commands through the
+MAVSDK adapter, track requests on ``flight/track_request``, phase changes on ``flight/state``).
+
+Frames: ``map`` (ENU, z up) everywhere. Two sources of position live in that frame:
+the autopilot's estimate (``Telemetry``, used for takeoff, search, approach and map holds) and
+LiDAR-inertial odometry (``Odometry``, the frame the landing sites are in, used in FINAL).
+FINAL therefore flies with velocity commands from the odometry error (an outer position loop
+here), so an offset between the two frames' origins does not matter. Heights are above the
+home ground (first landed telemetry) except in FINAL, where they are above the site.
+
+Phases (``shared_schema.messages.PHASES``)::
+
+    PREFLIGHT -> TAKEOFF -> SEARCH -> APPROACH -> MAP -> SELECT -> FINAL -> LANDED -> DISARMED
+    (airborne at start: PREFLIGHT -> SEARCH)
+
+plus HOLD (failsafes and operator hold; resumes the phase it interrupted), ABORTED (climb away
+from a rejected site or after an operator abort), RETURN (return to launch) and FAILED.
+
+Failsafes: vision gone -> HOLD, then climb and search again; mapping gone -> HOLD, then land in
+place or return (``mapping_lost_action``); track LOST -> HOLD until TRACKING again (then
+APPROACH resumes), else search elsewhere; no site in time -> search elsewhere, after
+``max_search_rounds`` return; autopilot link lost -> report and send nothing to the vehicle;
+battery low -> land at the best known site now (or in place); operator commands
+(``shared_schema.messages.COMMANDS``). Every phase has a timeout in the config.
+
+A Land command is a handover: the autopilot finishes the touchdown (PX4 land mode), the
+mission watches telemetry for ``landed``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence, Union
+
+import numpy as np
+
+from shared_schema.classes import LANDING_PRIORITY, priority_rank
+from shared_schema.messages import COMMANDS, PHASES, TRACK_STATES
+
+from .geometry import camera_offset_to_map, clip_norm, clip_velocity_map
+
+logger = logging.getLogger(__name__)
+
+PREFLIGHT, TAKEOFF, SEARCH, APPROACH, MAP, SELECT, FINAL = PHASES[:7]
+HOLD, RETURN, LANDED, DISARMED, ABORTED, FAILED = PHASES[7:]
+TERMINAL = frozenset({DISARMED, FAILED})
+# Phases in which a lost service interrupts the mission (HOLD); elsewhere it is only recorded.
+ACTIVE = frozenset({SEARCH, APPROACH, MAP, SELECT, FINAL})
+
+SEARCH_PATTERNS = ("expanding_square", "lawnmower")
+MAPPING_LOST_ACTIONS = ("land", "return")
+HAZARD_KINDS = ("person", "vehicle", "obstacle")
+
+
+class MissionConfigError(ValueError):
+    """A mission config value that cannot be used (named in the message)."""
+
+
+class MissionInputError(ValueError):
+    """An event the mission cannot use (wrong type, non-finite values)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    """Every number of the mission. Heights in metres above the home ground (search, map) or
+    above the site (descent profile); speeds m/s; gains 1/s; times s."""
+
+    # altitudes
+    takeoff_alt_m: float = 5.0
+    search_alt_m: float = 30.0
+    map_alt_m: float = 10.0
+    map_min_alt_m: float = 8.0  # MAP descends slowly down to here
+    alt_tolerance_m: float = 1.0
+    abort_climb_m: float = 5.0  # an abort climbs at least this much (up to search_alt_m)
+    # global command limits (the adapter clips again with its own)
+    max_xy_speed_m_s: float = 3.0
+    max_up_speed_m_s: float = 2.0
+    max_down_speed_m_s: float = 1.5
+    alt_hold_gain_per_s: float = 0.8
+    # search
+    search_pattern: str = "expanding_square"
+    search_leg_m: float = 20.0  # expanding-square spacing / lawnmower row spacing
+    search_extent_m: float = 120.0  # half-size of the searched square around the origin
+    waypoint_tolerance_m: float = 2.0
+    max_search_rounds: int = 3
+    candidate_min_area_m2: float = 4.0
+    candidate_min_area_px: int = 400  # used when a candidate has no ground area
+    candidate_distance_scale_m: float = 20.0  # utility = area / (1 + distance / scale)
+    candidates_max_age_s: float = 1.0
+    excluded_area_radius_m: float = 10.0  # an area that failed is not chosen again
+    camera_hfov_deg: float = 80.0  # for candidates without a ground offset
+    camera_R_bodyxy_camxy: tuple[tuple[float, float], tuple[float, float]] = ((0.0, -1.0), (-1.0, 0.0))
+    # approach (visual servoing)
+    approach_gain_per_s: float = 0.6  # v_xy = gain * offset_m (map axes)
+    approach_max_xy_speed_m_s: float = 2.0
+    approach_descent_speed_m_s: float = 1.0
+    approach_descent_gate_m: float = 3.0  # descend only while |offset| is below this
+    approach_center_tolerance_m: float = 0.7
+    track_max_age_s: float = 0.5
+    # map
+    map_min_time_s: float = 5.0
+    map_min_points: int = 2000
+    map_descent_speed_m_s: float = 0.2
+    map_hold_gain_per_s: float = 0.8
+    # select
+    require_approval: bool = False
+    min_site_score: float = 0.0
+    site_exclusion_radius_m: float = 2.0
+    sites_max_age_s: float = 3.0
+    # final
+    final_xy_gain_per_s: float = 0.8
+    final_max_xy_speed_m_s: float = 1.5
+    final_xy_tolerance_m: float = 0.5  # descend only while this close over the site
+    descent_fast_m_s: float = 1.2
+    descent_slow_m_s: float = 0.3
+    descent_fast_height_m: float = 8.0  # full speed above, slow below descent_slow_height_m
+    descent_slow_height_m: float = 2.5
+    land_handover_height_m: float = 0.8  # below: Land (the autopilot touches down)
+    site_match_radius_m: float = 1.0
+    site_score_drop_ratio: float = 0.5  # abort when score < ratio * score at selection
+    site_miss_limit: int = 2  # consecutive landing_sites without the site -> abort
+    site_clear_radius_m: float = 2.0  # hazards closer than this (+ their radius) -> abort
+    odometry_max_age_s: float = 0.5
+    odometry_lost_timeout_s: float = 3.0
+    # health and failsafes
+    telemetry_max_age_s: float = 1.0
+    require_vision: bool = True
+    require_mapping: bool = True
+    min_battery_takeoff: float = 0.5
+    battery_low: float = 0.25
+    battery_critical: float = 0.12
+    vision_lost_timeout_s: float = 10.0
+    mapping_lost_timeout_s: float = 10.0
+    mapping_lost_action: str = "land"
+    track_lost_timeout_s: float = 8.0
+    # phase timeouts
+    preflight_timeout_s: float = 60.0
+    takeoff_timeout_s: float = 40.0
+    search_timeout_s: float = 300.0
+    approach_timeout_s: float = 90.0
+    map_timeout_s: float = 60.0
+    select_timeout_s: float = 30.0
+    approval_timeout_s: float = 60.0
+    final_timeout_s: float = 120.0
+    hold_timeout_s: float = 120.0
+    aborted_timeout_s: float = 30.0
+    return_timeout_s: float = 300.0
+    landed_timeout_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or f.name in ("search_pattern", "mapping_lost_action", "camera_R_bodyxy_camxy"):
+                continue
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise MissionConfigError(f"mission.{f.name}: {v!r} is not a finite number")
+            if v < 0:
+                raise MissionConfigError(f"mission.{f.name}: {v!r} must not be negative")
+        if self.search_pattern not in SEARCH_PATTERNS:
+            raise MissionConfigError(f"mission.search_pattern: {self.search_pattern!r} not in {SEARCH_PATTERNS}")
+        if self.mapping_lost_action not in MAPPING_LOST_ACTIONS:
+            raise MissionConfigError(
+                f"mission.mapping_lost_action: {self.mapping_lost_action!r} not in {MAPPING_LOST_ACTIONS}"
+            )
+        R = np.asarray(self.camera_R_bodyxy_camxy, dtype=float)
+        if R.shape != (2, 2) or not np.all(np.isfinite(R)):
+            raise MissionConfigError("mission.camera_R_bodyxy_camxy: must be a finite 2x2 matrix")
+        for name in ("search_leg_m", "waypoint_tolerance_m", "candidate_distance_scale_m", "alt_tolerance_m"):
+            if getattr(self, name) <= 0:
+                raise MissionConfigError(f"mission.{name}: must be > 0")
+        if not self.map_alt_m < self.search_alt_m:
+            raise MissionConfigError("mission.map_alt_m: must be below search_alt_m")
+        if self.map_min_alt_m > self.map_alt_m:
+            raise MissionConfigError("mission.map_min_alt_m: must not be above map_alt_m")
+        if not self.descent_slow_height_m < self.descent_fast_height_m:
+            raise MissionConfigError("mission.descent_slow_height_m: must be below descent_fast_height_m")
+        if not 0 < self.descent_slow_m_s <= self.descent_fast_m_s <= self.max_down_speed_m_s:
+            raise MissionConfigError(
+                "mission.descent_slow_m_s/descent_fast_m_s: need 0 < slow <= fast <= max_down_speed_m_s"
+            )
+        if not self.battery_critical <= self.battery_low <= 1.0:
+            raise MissionConfigError("mission.battery_critical/battery_low: need critical <= low <= 1")
+        if self.site_miss_limit < 1 or self.max_search_rounds < 1:
+            raise MissionConfigError("mission.site_miss_limit/max_search_rounds: must be >= 1")
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> MissionConfig:
+        """Build from plain values; unknown keys are refused with the key named."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise MissionConfigError(f"mission.{unknown[0]}: unknown key (known: {', '.join(sorted(names))})")
+        vals = dict(values)
+        if "camera_R_bodyxy_camxy" in vals:
+            vals["camera_R_bodyxy_camxy"] = tuple(tuple(float(x) for x in row) for row in vals["camera_R_bodyxy_camxy"])
+        return cls(**vals)
+
+    def phase_timeout_s(self, phase: str) -> float | None:
+        """The timeout of ``phase`` (None: no timeout, terminal phases)."""
+        return {
+            PREFLIGHT: self.preflight_timeout_s,
+            TAKEOFF: self.takeoff_timeout_s,
+            SEARCH: self.search_timeout_s,
+            APPROACH: self.approach_timeout_s,
+            MAP: self.map_timeout_s,
+            SELECT: self.select_timeout_s,
+            FINAL: self.final_timeout_s,
+            HOLD: self.hold_timeout_s,
+            ABORTED: self.aborted_timeout_s,
+            RETURN: self.return_timeout_s,
+            LANDED: self.landed_timeout_s,
+        }.get(phase)
+
+
+# --------------------------------------------------------------------------------------------
+# Events (inputs). Arrays: float64, map frame (ENU, z up), metres.
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Tick:
+    """Time passes; the mission runs its phase step (setpoints, timeouts) on ticks."""
+
+    now_s: float
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """The autopilot's estimate. position_map/velocity_map: (3,), m and m/s, map.
+    yaw_rad: map yaw (from east, CCW). battery: 0..1 or None."""
+
+    now_s: float
+    position_map: np.ndarray
+    velocity_map: np.ndarray
+    yaw_rad: float
+    armed: bool
+    in_air: bool
+    landed: bool
+    battery: float | None = None
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """LiDAR-inertial odometry: position_map (3,), m, map (the landing sites' frame)."""
+
+    now_s: float
+    position_map: np.ndarray
+    yaw_rad: float
+    degenerate: bool = False
+
+
+@dataclass(frozen=True)
+class CandidateInfo:
+    """One landing-area candidate of a camera frame. centroid_px: (2,) px (x right, y down);
+    offset_m: (2,) m ground offset from the optical axis in camera x/y, if vision knows it."""
+
+    id: int
+    class_id: int
+    area_px: int
+    area_m2: float | None
+    centroid_px: np.ndarray
+    bbox_xywh: np.ndarray | None = None
+    offset_m: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Candidates of one frame; width/height: image size, px; altitude_m: height the frame was
+    taken at (None: the mission uses its own)."""
+
+    now_s: float
+    seq: int
+    width: int
+    height: int
+    candidates: Sequence[CandidateInfo]
+    altitude_m: float | None = None
+
+
+@dataclass(frozen=True)
+class Track:
+    """Tracker output. state in TRACK_STATES; offset_m: (2,) m target minus image centre on the
+    ground, camera x/y axes; offset_px: (2,) px; request_id: the request it answers (None: any)."""
+
+    now_s: float
+    state: str
+    offset_m: np.ndarray | None
+    offset_px: np.ndarray | None = None
+    reacquired: bool = False
+    score: float = 0.0
+    request_id: int | None = None
+
+
+@dataclass(frozen=True)
+class Site:
+    """A landing site: position (3,), m, map (ground point); yaw_rad: chosen landing yaw."""
+
+    position: np.ndarray
+    score: float
+    yaw_rad: float = math.nan
+    class_id: int | None = None
+
+
+@dataclass(frozen=True)
+class LandingSites:
+    now_s: float
+    sites: Sequence[Site]
+    rejected: dict[str, int] = field(default_factory=dict)
+    no_site_reason: str | None = None
+    n_map_points: int = 0
+
+
+@dataclass(frozen=True)
+class Hazard:
+    """Something that must not be landed on: kind in HAZARD_KINDS, position (3,), m, map
+    (odometry frame), radius_m its extent."""
+
+    now_s: float
+    kind: str
+    position: np.ndarray
+    radius_m: float = 0.5
+
+
+@dataclass(frozen=True)
+class ServiceAlive:
+    """Liveliness of another service (``vision``, ``mapping``)."""
+
+    now_s: float
+    name: str
+    alive: bool
+
+
+@dataclass(frozen=True)
+class OperatorCommand:
+    now_s: float
+    cmd: str
+
+
+@dataclass(frozen=True)
+class LinkLost:
+    now_s: float
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class LinkRestored:
+    now_s: float
+
+
+Event = Union[
+    Tick, Telemetry, Odometry, Candidates, Track, LandingSites, Hazard, ServiceAlive, OperatorCommand,
+    LinkLost, LinkRestored,
+]
+
+
+# --------------------------------------------------------------------------------------------
+# Commands (outputs)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Arm:
+    pass
+
+
+@dataclass(frozen=True)
+class Takeoff:
+    """Take off to alt_m above home."""
+
+    alt_m: float
+
+
+@dataclass(frozen=True)
+class VelocitySetpoint:
+    """v_map: (3,), m/s, map. yaw_rad: map yaw to hold (None: keep); yaw_rate_rad_s: CCW."""
+
+    v_map: np.ndarray
+    yaw_rad: float | None = None
+    yaw_rate_rad_s: float | None = None
+
+
+@dataclass(frozen=True)
+class PositionSetpoint:
+    """p_map: (3,), m, map (autopilot's estimate frame); yaw_rad: map yaw (None: keep)."""
+
+    p_map: np.ndarray
+    yaw_rad: float | None = None
+
+
+@dataclass(frozen=True)
+class Hold:
+    pass
+
+
+@dataclass(frozen=True)
+class Land:
+    pass
+
+
+@dataclass(frozen=True)
+class ReturnToLaunch:
+    pass
+
+
+@dataclass(frozen=True)
+class Disarm:
+    pass
+
+
+@dataclass(frozen=True)
+class RequestTrack:
+    request_id: int
+    candidate_id: int | None
+    candidates_seq: int | None
+    bbox_xywh: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class StopTrack:
+    request_id: int
+
+
+@dataclass(frozen=True)
+class PhaseChanged:
+    old: str
+    new: str
+    reason: str
+    now_s: float
+
+
+@dataclass(frozen=True)
+class Notice:
+    """Something the operator should see (logged and published by the service)."""
+
+    level: str  # "info" | "warning" | "error"
+    text: str
+
+
+Command = Union[
+    Arm, Takeoff, VelocitySetpoint, PositionSetpoint, Hold, Land, ReturnToLaunch, Disarm, RequestTrack,
+    StopTrack, PhaseChanged, Notice,
+]
+VEHICLE_COMMANDS = (Arm, Takeoff, VelocitySetpoint, PositionSetpoint, Hold, Land, ReturnToLaunch, Disarm)
+
+
+@dataclass(frozen=True)
+class MissionState:
+    """Snapshot for ``flight/state``."""
+
+    phase: str
+    previous_phase: str | None
+    reason: str
+    phase_time_s: float
+    mission_time_s: float
+    target_map: np.ndarray | None
+    awaiting_approval: bool
+    search_round: int
+    link_ok: bool
+    hold_kind: str | None
+    rejected_inputs: dict[str, int]
+
+
+# --------------------------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------------------------
+
+
+def descent_speed_m_s(height_m: float, cfg: MissionConfig) -> float:
+    """Descent speed (m/s, positive down) at ``height_m`` above the site: fast high up, slow
+    near the ground, linear in between."""
+    h = float(height_m)
+    if h >= cfg.descent_fast_height_m:
+        return cfg.descent_fast_m_s
+    if h <= cfg.descent_slow_height_m:
+        return cfg.descent_slow_m_s
+    f = (h - cfg.descent_slow_height_m) / (cfg.descent_fast_height_m - cfg.descent_slow_height_m)
+    return cfg.descent_slow_m_s + f * (cfg.descent_fast_m_s - cfg.descent_slow_m_s)
+
+
+def search_waypoints(pattern: str, leg_m: float, extent_m: float) -> list[np.ndarray]:
+    """Waypoints (2,), m, relative to the search origin: an expanding square (legs E, N, W, S
+    growing by ``leg_m`` every second leg) or a lawnmower (rows along x, ``leg_m`` apart), both
+    within +-``extent_m``. The first waypoint is the origin itself."""
+    out = [np.zeros(2)]
+    if pattern == "expanding_square":
+        dirs = (np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([-1.0, 0.0]), np.array([0.0, -1.0]))
+        p = np.zeros(2)
+        i = 0
+        while True:
+            p = p + dirs[i % 4] * leg_m * (i // 2 + 1)
+            if np.max(np.abs(p)) > extent_m:
+                break
+            out.append(p.copy())
+            i += 1
+    elif pattern == "lawnmower":
+        n_rows = int(math.floor(2 * extent_m / leg_m)) + 1
+        for r in range(n_rows):
+            y = -extent_m + r * leg_m
+            xs = (-extent_m, extent_m) if r % 2 == 0 else (extent_m, -extent_m)
+            out.extend([np.array([xs[0], y]), np.array([xs[1], y])])
+    else:
+        raise MissionConfigError(f"mission.search_pattern: {pattern!r} not in {SEARCH_PATTERNS}")
+    return out
+
+
+def _finite(*arrays) -> bool:
+    for a in arrays:
+        if a is None:
+            return False
+        if not np.all(np.isfinite(np.asarray(a, dtype=float))):
+            return False
+    return True
+
+
+def _vec(a, n: int, name: str) -> np.ndarray:
+    v = np.asarray(a, dtype=float).reshape(-1)
+    if v.shape != (n,):
+        raise MissionInputError(f"{name}: shape {v.shape}, expected ({n},)")
+    if not np.all(np.isfinite(v)):
+        raise MissionInputError(f"{name}: non-finite values {v}")
+    return v
+
+
+# --------------------------------------------------------------------------------------------
+# The mission
+# --------------------------------------------------------------------------------------------
+
+
+class Mission:
+    """The landing mission. ``handle(event) -> list[Command]``; see the module docstring."""
+
+    def __init__(self, config: MissionConfig | None = None) -> None:
+        self.cfg = config or MissionConfig()
+        self._R_cam = np.asarray(self.cfg.camera_R_bodyxy_camxy, dtype=float)
+        self.phase = PREFLIGHT
+        self.previous_phase: str | None = None
+        self.reason = "start"
+        self._now: float | None = None
+        self._t_start: float | None = None
+        self._phase_since = 0.0
+        self._out: list = []
+        self.rejected_inputs: dict[str, int] = {}
+        # knowledge
+        self._tel: Telemetry | None = None
+        self._home_z: float | None = None
+        self._odom: Odometry | None = None
+        self._cands: Candidates | None = None
+        self._track: Track | None = None
+        self._sites: LandingSites | None = None
+        self._best_known: Site | None = None
+        self._alive: dict[str, bool] = {}
+        self.link_ok = True
+        self._battery_action_done = False
+        # phase context
+        self._hold_kind: str | None = None
+        self._resume: str | None = None
+        self._after_abort: str = SELECT
+        self._abort_target_h = 0.0
+        self._search_origin: np.ndarray | None = None
+        self._waypoints: list[np.ndarray] = []
+        self._wp_index = 0
+        self._search_round = 1
+        self._search_yaw: float | None = None
+        self._excluded_areas: list[np.ndarray] = []
+        self._excluded_sites: list[np.ndarray] = []
+        self._request_id = 0
+        self._tracking = False
+        self._target_ground_xy: np.ndarray | None = None
+        self._approach_yaw: float | None = None
+        self._hold_xy: np.ndarray | None = None
+        self._hold_z: float | None = None
+        self._proposed: Site | None = None
+        self._awaiting = False
+        self._site: Site | None = None
+        self._site_score0 = 0.0
+        self._site_misses = 0
+        self._handover = False
+        self._final_blind = False
+        self._odom_bad_since: float | None = None
+
+    # ---- public -----------------------------------------------------------------------------
+
+    @property
+    def now_s(self) -> float:
+        return self._now if self._now is not None else 0.0
+
+    def state(self) -> MissionState:
+        target = None
+        if self.phase == FINAL and self._site is not None:
+            target = self._site.position.copy()
+        elif self.phase == SELECT and self._proposed is not None:
+            target = self._proposed.position.copy()
+        return MissionState(
+            phase=self.phase,
+            previous_phase=self.previous_phase,
+            reason=self.reason,
+            phase_time_s=self.now_s - self._phase_since,
+            mission_time_s=0.0 if self._t_start is None else self.now_s - self._t_start,
+            target_map=target,
+            awaiting_approval=self._awaiting,
+            search_round=self._search_round,
+            link_ok=self.link_ok,
+            hold_kind=self._hold_kind if self.phase == HOLD else None,
+            rejected_inputs=dict(self.rejected_inputs),
+        )
+
+    def handle(self, event: Event) -> list[Command]:
+        """Take one event, return the commands to execute in order. Bad events are refused
+        (counted in ``rejected_inputs``, reported once per kind) and change nothing."""
+        self._out = []
+        now = getattr(event, "now_s", None)
+        if not isinstance(now, (int, float)) or isinstance(now, bool) or not math.isfinite(now):
+            self._reject("time", f"event {type(event).__name__} without a finite now_s")
+            return self._flush()
+        if self._now is None:
+            self._now = self._t_start = self._phase_since = float(now)
+        self._now = max(self._now, float(now))  # the clock never goes back
+        handler = self._HANDLERS.get(type(event))
+        if handler is None:
+            self._reject("type", f"unknown event type {type(event).__name__}")
+            return self._flush()
+        try:
+            handler(self, event)
+        except MissionInputError as e:
+            self._reject(type(event).__name__, str(e))
+        return self._flush()
+
+    # ---- plumbing ---------------------------------------------------------------------------
+
+    def _flush(self) -> list[Command]:
+        out, self._out = self._out, []
+        if not self.link_ok:
+            out = [c for c in out if not isinstance(c, VEHICLE_COMMANDS)]
+        return out
+
+    def _emit(self, *cmds) -> None:
+        self._out.extend(cmds)
+
+    def _notice(self, level: str, text: str) -> None:
+        getattr(logger, {"info": "info", "warning": "warning", "error": "error"}[level])("mission: %s", text)
+        self._emit(Notice(level, text))
+
+    def _reject(self, kind: str, text: str) -> None:
+        n = self.rejected_inputs.get(kind, 0) + 1
+        self.rejected_inputs[kind] = n
+        if n == 1:
+            self._notice("warning", f"refused input ({kind}): {text}; further ones are counted")
+
+    def _phase_time(self) -> float:
+        return self.now_s - self._phase_since
+
+    def _goto(self, new: str, reason: str, **ctx) -> None:
+        """Change phase (PhaseChanged first, then the new phase's entry commands)."""
+        blind_landing = new == FINAL and ctx.get("site", "keep") is None
+        if new in ACTIVE and not ctx.get("skip_service_check") and not blind_landing:
+            missing = self._missing_service()
+            if missing is not None:
+                resume = SEARCH if new == APPROACH else new  # no track request was sent yet
+                self._enter_hold(f"{missing}_lost", resume=resume, reason=f"{reason}; but {missing} is gone")
+                return
+        old = self.phase
+        self.previous_phase, self.phase, self.reason = old, new, reason
+        self._phase_since = self.now_s
+        logger.info("mission: %s -> %s (%s)", old, new, reason)
+        self._emit(PhaseChanged(old, new, reason, self.now_s))
+        self._awaiting = False
+        enter = self._ENTER.get(new)
+        if enter is not None:
+            enter(self, **ctx)
+
+    def _missing_service(self) -> str | None:
+        if self.cfg.require_vision and not self._alive.get("vision", False):
+            return "vision"
+        if self.cfg.require_mapping and not self._alive.get("mapping", False):
+            return "mapping"
+        return None
+
+    # ---- knowledge --------------------------------------------------------------------------
+
+    def _height(self) -> float:
+        """Height above home ground from telemetry (nan without telemetry)."""
+        if self._tel is None:
+            return math.nan
+        return float(self._tel.position_map[2]) - (self._home_z or 0.0)
+
+    def _pos(self) -> np.ndarray:
+        return self._tel.position_map if self._tel is not None else np.full(3, np.nan)
+
+    def _yaw(self) -> float:
+        return self._tel.yaw_rad if self._tel is not None else 0.0
+
+    def _airborne(self) -> bool:
+        return self._tel is not None and self._tel.in_air and not self._tel.landed
+
+    def _fresh(self, ev, max_age_s: float) -> bool:
+        return ev is not None and self.now_s - ev.now_s <= max_age_s
+
+    def _odom_ok(self) -> bool:
+        return self._fresh(self._odom, self.cfg.odometry_max_age_s) and not self._odom.degenerate
+
+    # ---- event handlers ---------------------------------------------------------------------
+
+    def _on_tick(self, ev: Tick) -> None:
+        if not self.link_ok or self.phase in TERMINAL:
+            return
+        timeout = self.cfg.approval_timeout_s if (self.phase == SELECT and self._awaiting) else None
+        if timeout is None:
+            timeout = self._hold_timeout() if self.phase == HOLD else self.cfg.phase_timeout_s(self.phase)
+        if timeout is not None and self._phase_time() > timeout:
+            self._on_timeout()
+            return
+        step = self._STEP.get(self.phase)
+        if step is not None:
+            step(self)
+
+    def _on_telemetry(self, ev: Telemetry) -> None:
+        pos = _vec(ev.position_map, 3, "telemetry.position_map")
+        vel = _vec(ev.velocity_map, 3, "telemetry.velocity_map")
+        if not math.isfinite(ev.yaw_rad):
+            raise MissionInputError(f"telemetry.yaw_rad: {ev.yaw_rad}")
+        batt = ev.battery
+        if batt is not None and not math.isfinite(batt):
+            batt = None
+        ev = dataclasses.replace(ev, position_map=pos, velocity_map=vel, battery=batt)
+        self._tel = ev
+        if self._home_z is None:
+            # home ground: where it sits at start; airborne at start: the map origin is the ground
+            self._home_z = float(pos[2]) if (ev.landed or not ev.in_air) else 0.0
+        if ev.landed and not ev.in_air and self.phase in (FINAL, RETURN) and self.link_ok:
+            self._goto(LANDED, "touchdown" if self.phase == FINAL else "landed after return")
+        elif self.phase == LANDED and not ev.armed and self.link_ok:
+            self._goto(DISARMED, "disarmed on the ground")
+        self._check_battery()
+
+    def _on_odometry(self, ev: Odometry) -> None:
+        pos = _vec(ev.position_map, 3, "odometry.position_map")
+        if not math.isfinite(ev.yaw_rad):
+            raise MissionInputError(f"odometry.yaw_rad: {ev.yaw_rad}")
+        self._odom = dataclasses.replace(ev, position_map=pos)
+
+    def _on_candidates(self, ev: Candidates) -> None:
+        if ev.width <= 0 or ev.height <= 0:
+            raise MissionInputError(f"candidates: image size {ev.width}x{ev.height}")
+        good = []
+        for c in ev.candidates:
+            if not _finite(c.centroid_px) or np.asarray(c.centroid_px).shape != (2,):
+                self._reject("candidate", f"candidate {c.id}: bad centroid {c.centroid_px}")
+                continue
+            good.append(c)
+        self._cands = dataclasses.replace(ev, candidates=tuple(good))
+
+    def _on_track(self, ev: Track) -> None:
+        if ev.state not in TRACK_STATES:
+            raise MissionInputError(f"track.state: {ev.state!r} not in {TRACK_STATES}")
+        if ev.request_id is not None and ev.request_id != self._request_id:
+            return  # an answer to an older request
+        if ev.state == "TRACKING" and (ev.offset_m is None or not _finite(ev.offset_m)):
+            raise MissionInputError("track.offset_m: TRACKING without a finite ground offset")
+        self._track = ev
+        if ev.state == "TRACKING":
+            self._tracking = True
+            if self.phase == HOLD and self._hold_kind == "track_lost":
+                self._resume_from_hold(f"track reacquired{' (tracker re-detection)' if ev.reacquired else ''}")
+        elif self.phase == APPROACH and (ev.state == "LOST" or (ev.state == "IDLE" and self._tracking)):
+            self._tracking = False
+            self._enter_hold("track_lost", resume=APPROACH, reason=f"track {ev.state}")
+
+    def _on_sites(self, ev: LandingSites) -> None:
+        sites = []
+        for s in ev.sites:
+            if not _finite(s.position, [s.score]) or np.asarray(s.position).shape != (3,):
+                self._reject("site", f"site with bad position/score {s.position}, {s.score}")
+                continue
+            sites.append(dataclasses.replace(s, position=np.asarray(s.position, dtype=float)))
+        self._sites = dataclasses.replace(ev, sites=tuple(sites))
+        best = self._best_site(sites)
+        if best is not None:
+            self._best_known = best
+        if self.phase == FINAL and self._site is not None and not self._final_blind and self.link_ok:
+            self._recheck_site(sites)
+
+    def _on_hazard(self, ev: Hazard) -> None:
+        pos = _vec(ev.position, 3, "hazard.position")
+        if ev.kind not in HAZARD_KINDS:
+            raise MissionInputError(f"hazard.kind: {ev.kind!r} not in {HAZARD_KINDS}")
+        if self.phase == FINAL and self._site is not None and not self._final_blind and self.link_ok:
+            d = float(np.linalg.norm(pos[:2] - self._site.position[:2]))
+            if d <= self.cfg.site_clear_radius_m + max(0.0, float(ev.radius_m)):
+                self._abort_final(f"{ev.kind} entered the site ({d:.1f} m from its centre)")
+
+    def _on_alive(self, ev: ServiceAlive) -> None:
+        was = self._alive.get(ev.name)
+        self._alive[ev.name] = bool(ev.alive)
+        required = (ev.name == "vision" and self.cfg.require_vision) or (
+            ev.name == "mapping" and self.cfg.require_mapping
+        )
+        if not required or was == ev.alive:
+            return
+        if not ev.alive:
+            self._notice("warning", f"{ev.name} service is gone")
+            if self.link_ok and (self.phase in ACTIVE and not (self.phase == FINAL and self._final_blind)):
+                self._enter_hold(f"{ev.name}_lost", resume=self.phase, reason=f"{ev.name} gone")
+            elif self.phase == HOLD and self._hold_kind in ("track_lost",):
+                self._hold_kind = f"{ev.name}_lost"
+        else:
+            self._notice("info", f"{ev.name} service is back")
+            if self.phase == HOLD and self._hold_kind in ("vision_lost", "mapping_lost") and self.link_ok:
+                self._resume_from_hold(f"{ev.name} back")
+
+    def _on_operator(self, ev: OperatorCommand) -> None:
+        cmd = ev.cmd
+        if cmd not in COMMANDS:
+            raise MissionInputError(f"operator command {cmd!r} not in {COMMANDS}")
+        if self.phase in TERMINAL:
+            self._notice("info", f"operator {cmd}: ignored in {self.phase}")
+            return
+        if not self.link_ok:
+            self._notice("warning", f"operator {cmd}: refused, the autopilot link is down")
+            return
+        airborne = self._airborne()
+        if cmd == "abort":
+            if airborne and self.phase not in (LANDED,):
+                self._leave_tracking()
+                self._goto(ABORTED, "operator abort", after=HOLD, climb_to=self.cfg.search_alt_m)
+            elif self.phase in (PREFLIGHT, TAKEOFF):
+                self._goto(ABORTED, "operator abort on the ground", after=None)
+                if self._tel is not None and self._tel.armed:
+                    self._emit(Disarm())
+        elif cmd == "hold":
+            if airborne and self.phase != HOLD:
+                self._enter_hold("operator", resume=self.phase, reason="operator hold")
+        elif cmd == "resume":
+            if self.phase == HOLD and self._hold_kind in ("operator", "link"):
+                self._resume_from_hold("operator resume")
+            elif self.phase == ABORTED and self._after_abort is None and not airborne:
+                self._goto(PREFLIGHT, "operator resume")
+            else:
+                self._notice("info", f"operator resume: nothing to resume in {self.phase}")
+        elif cmd in ("approve", "reject"):
+            if self.phase == SELECT and self._awaiting and self._proposed is not None:
+                if cmd == "approve":
+                    self._goto(FINAL, "operator approved the site", site=self._proposed)
+                else:
+                    self._excluded_sites.append(self._proposed.position[:2].copy())
+                    self._notice("info", "operator rejected the site; choosing another")
+                    self._proposed, self._awaiting = None, False
+            else:
+                self._notice("info", f"operator {cmd}: no site is awaiting approval")
+        elif cmd == "return":
+            if airborne:
+                self._leave_tracking()
+                self._goto(RETURN, "operator return")
+        elif cmd == "land_now":
+            if airborne:
+                self._leave_tracking()
+                self._goto(FINAL, "operator land now", site=None)
+        else:  # reset_map and future commands are not the mission's
+            self._notice("info", f"operator {cmd}: not a mission command")
+
+    def _on_link_lost(self, ev: LinkLost) -> None:
+        if self.link_ok:
+            self.link_ok = False
+            self._notice("error", f"autopilot link lost{': ' + ev.reason if ev.reason else ''}; "
+                                  "not commanding the vehicle until it is back")
+
+    def _on_link_restored(self, ev: LinkRestored) -> None:
+        if self.link_ok:
+            return
+        self.link_ok = True
+        self._notice("info", "autopilot link restored")
+        if self.phase not in TERMINAL and self.phase not in (PREFLIGHT, LANDED) and self._airborne():
+            self._enter_hold("link", resume=self.phase if self.phase != HOLD else self._resume,
+                             reason="autopilot link restored; holding for the operator")
+
+    _HANDLERS: dict[type, Callable] = {}
+
+    # ---- failsafes --------------------------------------------------------------------------
+
+    def _check_battery(self) -> None:
+        b = self._tel.battery if self._tel is not None else None
+        if b is None or self._battery_action_done or not self._airborne() or not self.link_ok:
+            return
+        if self.phase in (LANDED, DISARMED, FAILED, PREFLIGHT):
+            return
+        if b <= self.cfg.battery_critical:
+            self._battery_action_done = True
+            if self.phase == FINAL and self._handover:
+                return
+            self._leave_tracking()
+            self._goto(FINAL, f"battery critical ({b:.0%}): land in place", site=None)
+        elif b <= self.cfg.battery_low:
+            self._battery_action_done = True
+            if self.phase == FINAL:
+                return  # already landing
+            self._leave_tracking()
+            site = self._best_known if self._best_known is not None and not self._excluded(self._best_known) else None
+            if site is not None:
+                self._goto(FINAL, f"battery low ({b:.0%}): landing at the best known site", site=site,
+                           skip_service_check=True)
+            else:
+                self._goto(FINAL, f"battery low ({b:.0%}) and no known site: land in place", site=None)
+
+    def _hold_timeout(self) -> float:
+        return {
+            "vision_lost": self.cfg.vision_lost_timeout_s,
+            "mapping_lost": self.cfg.mapping_lost_timeout_s,
+            "track_lost": self.cfg.track_lost_timeout_s,
+        }.get(self._hold_kind, self.cfg.hold_timeout_s)
+
+    def _enter_hold(self, kind: str, resume: str | None, reason: str) -> None:
+        if self.phase == HOLD:
+            self._hold_kind = kind  # a newer failsafe takes over the hold; resume target kept
+            self.reason = reason
+            self._notice("warning", f"hold: {reason}")
+            return
+        self._goto(HOLD, reason, kind=kind, resume=resume)
+
+    def _resume_from_hold(self, reason: str) -> None:
+        missing = self._missing_service()
+        if missing is not None:
+            self._hold_kind = f"{missing}_lost"
+            self._notice("warning", f"cannot resume: {missing} is gone")
+            return
+        target = self._resume or SEARCH
+        self._goto(target, reason, resumed=True)
+
+    def _on_timeout(self) -> None:
+        p, t = self.phase, self._phase_time()
+        why = f"{p} timeout ({t:.0f} s)"
+        if p == PREFLIGHT:
+            if self._airborne():
+                self._goto(RETURN, f"{why}: {self._preflight_problem() or 'checks'} failed in the air")
+            else:
+                self._goto(FAILED, f"{why}: {self._preflight_problem()}")
+        elif p == TAKEOFF:
+            if self._airborne():
+                self._emit(Land())
+            elif self._tel is not None and self._tel.armed:
+                self._emit(Disarm())
+            self._goto(FAILED, f"{why}: takeoff did not reach {self.cfg.takeoff_alt_m} m")
+        elif p == SEARCH:
+            self._goto(RETURN, f"{why}: no landing-area candidate found")
+        elif p == APPROACH:
+            self._search_elsewhere(f"{why}: could not centre over the area")
+        elif p == MAP:
+            self._search_elsewhere(f"{why}: no landing site mapped")
+        elif p == SELECT:
+            self._search_elsewhere(f"{why}: {'no approval' if self._awaiting else 'no usable site'}")
+        elif p == FINAL:
+            if self._final_blind or self._site is None:
+                self._emit(Land())  # keep asking the autopilot to land; nothing better to do
+                self._phase_since = self.now_s
+                self._notice("warning", f"{why}: still not landed, Land re-sent")
+            else:
+                self._abort_final(f"{why}: not landed")
+        elif p == HOLD:
+            self._hold_timed_out(why)
+        elif p == ABORTED:
+            self._goto(HOLD, f"{why}: climb not completed", kind="operator", resume=SEARCH)
+        elif p == RETURN:
+            self._goto(FINAL, f"{why}: landing in place", site=None)
+        elif p == LANDED:
+            self._emit(Disarm())
+            self._phase_since = self.now_s
+            self._notice("warning", f"{why}: still armed, Disarm re-sent")
+
+    def _hold_timed_out(self, why: str) -> None:
+        kind = self._hold_kind
+        self._leave_tracking()
+        if kind == "vision_lost":
+            self._search_elsewhere(f"{why}: vision still gone, climbing to search again", force=True)
+        elif kind == "mapping_lost":
+            if self.cfg.mapping_lost_action == "land":
+                self._goto(FINAL, f"{why}: mapping still gone, landing in place", site=None)
+            else:
+                self._goto(RETURN, f"{why}: mapping still gone, returning")
+        elif kind == "track_lost":
+            self._search_elsewhere(f"{why}: track not reacquired")
+        else:
+            self._goto(RETURN, f"{why}: returning")
+
+    def _search_elsewhere(self, reason: str, force: bool = False) -> None:
+        """Mark the current area as failed, climb and search on (or return after the last round)."""
+        self._leave_tracking()
+        if self._target_ground_xy is not None:
+            self._excluded_areas.append(self._target_ground_xy.copy())
+            self._target_ground_xy = None
+        if self._search_round >= self.cfg.max_search_rounds:
+            self._goto(RETURN, f"{reason}; {self._search_round} search rounds done, returning")
+            return
+        self._search_round += 1
+        self._goto(SEARCH, f"{reason}; search round {self._search_round}", skip_service_check=force)
+
+    def _leave_tracking(self) -> None:
+        if self._tracking or self.phase in (APPROACH, MAP) or (self.phase == HOLD and self._resume == APPROACH):
+            self._emit(StopTrack(self._request_id))
+        self._tracking = False
+        self._track = None
+
+    def _abort_final(self, reason: str) -> None:
+        if self._site is not None:
+            self._excluded_sites.append(self._site.position[:2].copy())
+        self._notice("warning", f"landing aborted: {reason}")
+        self._goto(ABORTED, reason, after=SELECT, climb_to=None)
+
+    def _excluded(self, site: Site) -> bool:
+        r = self.cfg.site_exclusion_radius_m
+        return any(float(np.linalg.norm(site.position[:2] - e)) <= r for e in self._excluded_sites)
+
+    def _best_site(self, sites) -> Site | None:
+        ok = [s for s in sites if s.score >= self.cfg.min_site_score and not self._excluded(s)]
+        return max(ok, key=lambda s: s.score) if ok else None
+
+    def _recheck_site(self, sites) -> None:
+        tgt = self._site.position
+        near = [(float(np.linalg.norm(s.position[:2] - tgt[:2])), s) for s in sites]
+        near = [(d, s) for d, s in near if d <= self.cfg.site_match_radius_m]
+        if not near:
+            self._site_misses += 1
+            if self._site_misses >= self.cfg.site_miss_limit:
+                self._abort_final(f"site no longer in landing_sites ({self._site_misses} updates)")
+            return
+        self._site_misses = 0
+        _, s = min(near, key=lambda t: t[0])
+        if s.score < self.cfg.site_score_drop_ratio * self._site_score0:
+            self._abort_final(f"site score fell from {self._site_score0:.3g} to {s.score:.3g}")
+            return
+        yaw = self._site.yaw_rad
+        self._site = dataclasses.replace(s, yaw_rad=yaw)  # refined position, same landing yaw
+
+    # ---- phase entries ----------------------------------------------------------------------
+
+    def _enter_takeoff(self, **_) -> None:
+        self._emit(Arm(), Takeoff(self.cfg.takeoff_alt_m))
+
+    def _enter_search(self, **_) -> None:
+        if self._search_origin is None:
+            self._search_origin = self._pos()[:2].copy()
+            self._waypoints = search_waypoints(self.cfg.search_pattern, self.cfg.search_leg_m, self.cfg.search_extent_m)
+            self._wp_index = 0
+        self._search_yaw = self._yaw()
+
+    def _enter_approach(self, resumed: bool = False, candidate: CandidateInfo | None = None,
+                        ground_xy: np.ndarray | None = None, **_) -> None:
+        if resumed:
+            return
+        self._request_id += 1
+        self._tracking = False
+        self._track = None
+        self._target_ground_xy = ground_xy
+        self._approach_yaw = self._yaw()
+        bbox = None if candidate is None or candidate.bbox_xywh is None else np.asarray(candidate.bbox_xywh, float)
+        self._emit(RequestTrack(self._request_id, None if candidate is None else candidate.id,
+                                None if self._cands is None else self._cands.seq, bbox))
+
+    def _enter_map(self, **_) -> None:
+        self._hold_xy = self._pos()[:2].copy()
+        self._hold_z = float(self._pos()[2])
+
+    def _enter_select(self, **_) -> None:
+        if self._tracking or self._track is not None:
+            self._emit(StopTrack(self._request_id))
+        self._tracking = False
+        self._track = None
+        self._proposed = None
+        self._hold_xy = self._pos()[:2].copy()
+        self._hold_z = float(self._pos()[2])
+
+    def _enter_final(self, site: Site | None = "keep", resumed: bool = False, **_) -> None:
+        if resumed:
+            if self._final_blind:
+                self._emit(Land())
+            self._handover = False
+            self._odom_bad_since = None
+            return
+        if site == "keep":
+            site = self._site
+        self._site = site
+        self._final_blind = site is None
+        self._handover = False
+        self._site_misses = 0
+        self._odom_bad_since = None
+        if site is None:
+            self._emit(Land())
+            return
+        self._site_score0 = float(site.score)
+        if not math.isfinite(site.yaw_rad):
+            self._site = dataclasses.replace(site, yaw_rad=self._odom.yaw_rad if self._odom else self._yaw())
+
+    def _enter_hold_phase(self, kind: str = "operator", resume: str | None = None, **_) -> None:
+        self._hold_kind = kind
+        self._resume = resume
+        self._emit(Hold())
+
+    def _enter_aborted(self, after: str | None = SELECT, climb_to: float | None = None, **_) -> None:
+        self._after_abort = after
+        if after is None:  # on the ground: nothing to fly
+            return
+        h = self._height()
+        target = climb_to if climb_to is not None else max(self.cfg.map_alt_m, h + self.cfg.abort_climb_m)
+        self._abort_target_h = min(max(target, h), self.cfg.search_alt_m)
+        self._hold_xy = self._pos()[:2].copy()
+
+    def _enter_return(self, **_) -> None:
+        self._emit(ReturnToLaunch())
+
+    def _enter_landed(self, **_) -> None:
+        self._emit(Disarm())
+
+    def _enter_failed(self, **_) -> None:
+        self._notice("error", f"mission failed: {self.reason}")
+
+    # ---- phase steps (on Tick) --------------------------------------------------------------
+
+    def _preflight_problem(self) -> str | None:
+        c = self.cfg
+        if not self._fresh(self._tel, c.telemetry_max_age_s):
+            return "no fresh telemetry"
+        if c.require_vision and not self._alive.get("vision", False):
+            return "vision not alive"
+        if c.require_mapping and not self._alive.get("mapping", False):
+            return "mapping not alive"
+        b = self._tel.battery
+        if b is not None and b < c.min_battery_takeoff and not self._airborne():
+            return f"battery {b:.0%} below {c.min_battery_takeoff:.0%}"
+        return None
+
+    def _step_preflight(self) -> None:
+        if self._preflight_problem() is not None:
+            return
+        if self._airborne():
+            self._goto(SEARCH, "checks passed, airborne at start")
+        else:
+            self._goto(TAKEOFF, "checks passed")
+
+    def _step_takeoff(self) -> None:
+        if self._airborne() and self._height() >= self.cfg.takeoff_alt_m - self.cfg.alt_tolerance_m:
+            self._goto(SEARCH, f"takeoff done at {self._height():.1f} m")
+
+    def _alt_hold_vz(self, target_h: float, max_up: float, max_down: float) -> float:
+        vz = self.cfg.alt_hold_gain_per_s * (target_h - self._height())
+        return float(min(max(vz, -max_down), max_up))
+
+    def _velocity(self, v_map: np.ndarray, yaw_rad: float | None) -> None:
+        c = self.cfg
+        v = clip_velocity_map(v_map, c.max_xy_speed_m_s, c.max_up_speed_m_s, c.max_down_speed_m_s)
+        self._emit(VelocitySetpoint(v, yaw_rad=yaw_rad))
+
+    def _step_search(self) -> None:
+        c = self.cfg
+        if self._height() >= c.search_alt_m - c.alt_tolerance_m:
+            chosen = self._choose_candidate()
+            if chosen is not None:
+                cand, ground = chosen
+                self._goto(APPROACH, f"candidate {cand.id} (class {cand.class_id}) chosen", candidate=cand,
+                           ground_xy=ground)
+                return
+        if self._wp_index >= len(self._waypoints):
+            self._goto(RETURN, "search pattern flown without a candidate")
+            return
+        wp = self._search_origin + self._waypoints[self._wp_index]
+        pos = self._pos()
+        if float(np.linalg.norm(pos[:2] - wp)) <= c.waypoint_tolerance_m and abs(self._height() - c.search_alt_m) <= c.alt_tolerance_m * 2:
+            self._wp_index += 1
+            if self._wp_index >= len(self._waypoints):
+                return
+            wp = self._search_origin + self._waypoints[self._wp_index]
+        z = (self._home_z or 0.0) + c.search_alt_m
+        self._emit(PositionSetpoint(np.array([wp[0], wp[1], z]), yaw_rad=self._search_yaw))
+
+    def _choose_candidate(self) -> tuple[CandidateInfo, np.ndarray] | None:
+        c = self.cfg
+        if not self._fresh(self._cands, c.candidates_max_age_s) or self._tel is None:
+            return None
+        cands = self._cands
+        h = cands.altitude_m if cands.altitude_m is not None and math.isfinite(cands.altitude_m) else self._height()
+        if not math.isfinite(h) or h <= 0:
+            return None
+        m_per_px = 2.0 * h * math.tan(math.radians(c.camera_hfov_deg) / 2.0) / cands.width
+        pos_xy = self._pos()[:2]
+        best = None
+        for cand in cands.candidates:
+            rank = priority_rank(int(cand.class_id))
+            if rank >= len(LANDING_PRIORITY):
+                continue
+            if cand.area_m2 is not None and math.isfinite(cand.area_m2):
+                area = float(cand.area_m2)
+                if area < c.candidate_min_area_m2:
+                    continue
+            else:
+                if cand.area_px < c.candidate_min_area_px:
+                    continue
+                area = float(cand.area_px) * m_per_px * m_per_px
+            if cand.offset_m is not None and _finite(cand.offset_m):
+                off_cam = np.asarray(cand.offset_m, dtype=float)
+            else:
+                centre = np.array([cands.width / 2.0, cands.height / 2.0])
+                off_cam = (np.asarray(cand.centroid_px, dtype=float) - centre) * m_per_px
+            off_map = camera_offset_to_map(off_cam, self._yaw(), self._R_cam)
+            ground = pos_xy + off_map
+            if any(float(np.linalg.norm(ground - e)) <= c.excluded_area_radius_m for e in self._excluded_areas):
+                continue
+            dist = float(np.linalg.norm(off_map))
+            utility = area / (1.0 + dist / c.candidate_distance_scale_m)
+            key = (rank, -utility)
+            if best is None or key < best[0]:
+                best = (key, cand, ground)
+        return None if best is None else (best[1], best[2])
+
+    def _step_approach(self) -> None:
+        c = self.cfg
+        tr = self._track
+        if tr is None or tr.state != "TRACKING" or not self._fresh(tr, c.track_max_age_s):
+            self._velocity(np.zeros(3), self._approach_yaw)  # wait for the tracker, hovering
+            return
+        off_map = camera_offset_to_map(tr.offset_m, self._yaw(), self._R_cam)
+        self._target_ground_xy = self._pos()[:2] + off_map
+        v_xy = clip_norm(c.approach_gain_per_s * off_map, c.approach_max_xy_speed_m_s)
+        err = float(np.linalg.norm(off_map))
+        h = self._height()
+        if err <= c.approach_descent_gate_m:
+            vz = self._alt_hold_vz(c.map_alt_m, c.max_up_speed_m_s, c.approach_descent_speed_m_s)
+        else:
+            vz = 0.0
+        if abs(h - c.map_alt_m) <= c.alt_tolerance_m and err <= c.approach_center_tolerance_m:
+            self._goto(MAP, f"centred over the area ({err:.2f} m) at {h:.1f} m")
+            return
+        self._velocity(np.array([v_xy[0], v_xy[1], vz]), self._approach_yaw)
+
+    def _hold_here_velocity(self, descend_to_h: float | None = None, speed_m_s: float = 0.0) -> np.ndarray:
+        """Velocity (3,) holding the phase's entry xy; height held at entry, or (with
+        ``descend_to_h``) descending at ``speed_m_s`` down to that height, then held."""
+        c = self.cfg
+        v_xy = clip_norm(c.map_hold_gain_per_s * (self._hold_xy - self._pos()[:2]), c.max_xy_speed_m_s)
+        h = self._height()
+        if descend_to_h is None or speed_m_s <= 0.0:
+            vz = self._alt_hold_vz(self._hold_z - (self._home_z or 0.0), c.max_up_speed_m_s, c.max_down_speed_m_s)
+        elif h > descend_to_h:
+            vz = -min(speed_m_s, c.alt_hold_gain_per_s * (h - descend_to_h))
+        else:
+            vz = self._alt_hold_vz(descend_to_h, c.max_up_speed_m_s, c.max_down_speed_m_s)
+        return np.array([v_xy[0], v_xy[1], vz])
+
+    def _step_map(self) -> None:
+        c = self.cfg
+        s = self._sites
+        if self._phase_time() >= c.map_min_time_s and self._fresh(s, c.sites_max_age_s):
+            usable = self._best_site(s.sites) is not None
+            if usable or s.n_map_points >= c.map_min_points:
+                self._goto(SELECT, f"map ready: {len(s.sites)} sites, {s.n_map_points} points")
+                return
+        self._velocity(self._hold_here_velocity(c.map_min_alt_m, c.map_descent_speed_m_s), self._yaw())
+
+    def _step_select(self) -> None:
+        c = self.cfg
+        if self._proposed is None:
+            s = self._sites
+            best = self._best_site(s.sites) if self._fresh(s, c.sites_max_age_s) else None
+            if best is not None:
+                if not c.require_approval:
+                    self._goto(FINAL, f"site chosen (score {best.score:.3g})", site=best)
+                    return
+                self._proposed, self._awaiting = best, True
+                self._phase_since = self.now_s  # the approval timeout counts from the proposal
+                p = best.position
+                self._notice("info", f"site at ({p[0]:.1f}, {p[1]:.1f}) score {best.score:.3g} awaits approval")
+        self._velocity(self._hold_here_velocity(), self._yaw())
+
+    def _step_final(self) -> None:
+        c = self.cfg
+        if self._final_blind or self._handover:
+            return  # the autopilot is landing; telemetry tells when it is down
+        if not self._odom_ok():
+            if self._odom_bad_since is None:
+                self._odom_bad_since = self.now_s
+                self._notice("warning", "odometry stale or degenerate in FINAL: holding")
+            if self.now_s - self._odom_bad_since > c.odometry_lost_timeout_s:
+                self._abort_final(f"odometry unusable for {self.now_s - self._odom_bad_since:.1f} s")
+                return
+            self._velocity(np.zeros(3), self._site.yaw_rad)
+            return
+        self._odom_bad_since = None
+        p = self._odom.position_map
+        err = self._site.position[:2] - p[:2]
+        dist = float(np.linalg.norm(err))
+        h = float(p[2] - self._site.position[2])
+        v_xy = clip_norm(c.final_xy_gain_per_s * err, c.final_max_xy_speed_m_s)
+        if dist <= c.final_xy_tolerance_m:
+            if h <= c.land_handover_height_m:
+                self._handover = True
+                self._notice("info", f"handing touchdown to the autopilot at {h:.2f} m, {dist:.2f} m off")
+                self._emit(Land())
+                return
+            vz = -descent_speed_m_s(h, c)
+        else:
+            vz = 0.0
+        self._velocity(np.array([v_xy[0], v_xy[1], vz]), self._site.yaw_rad)
+
+    def _step_hold(self) -> None:
+        return  # the autopilot holds (Hold sent on entry)
+
+    def _step_aborted(self) -> None:
+        c = self.cfg
+        if self._height() >= self._abort_target_h - c.alt_tolerance_m:
+            nxt = self._after_abort
+            if nxt == HOLD:
+                self._goto(HOLD, f"abort climb done at {self._height():.1f} m", kind="operator", resume=SEARCH)
+            else:
+                self._goto(SELECT, f"abort climb done at {self._height():.1f} m; choosing another site")
+            return
+        pos = self._pos()
+        v_xy = clip_norm(c.map_hold_gain_per_s * (self._hold_xy - pos[:2]), c.max_xy_speed_m_s)
+        self._velocity(np.array([v_xy[0], v_xy[1], c.max_up_speed_m_s]), self._yaw())
+
+
+# Tables (filled after the class body so the methods exist).
+Mission._HANDLERS = {
+    Tick: Mission._on_tick,
+    Telemetry: Mission._on_telemetry,
+    Odometry: Mission._on_odometry,
+    Candidates: Mission._on_candidates,
+    Track: Mission._on_track,
+    LandingSites: Mission._on_sites,
+    Hazard: Mission._on_hazard,
+    ServiceAlive: Mission._on_alive,
+    OperatorCommand: Mission._on_operator,
+    LinkLost: Mission._on_link_lost,
+    LinkRestored: Mission._on_link_restored,
+}
+Mission._ENTER = {
+    TAKEOFF: Mission._enter_takeoff,
+    SEARCH: Mission._enter_search,
+    APPROACH: Mission._enter_approach,
+    MAP: Mission._enter_map,
+    SELECT: Mission._enter_select,
+    FINAL: Mission._enter_final,
+    HOLD: Mission._enter_hold_phase,
+    ABORTED: Mission._enter_aborted,
+    RETURN: Mission._enter_return,
+    LANDED: Mission._enter_landed,
+    FAILED: Mission._enter_failed,
+}
+Mission._STEP = {
+    PREFLIGHT: Mission._step_preflight,
+    TAKEOFF: Mission._step_takeoff,
+    SEARCH: Mission._step_search,
+    APPROACH: Mission._step_approach,
+    MAP: Mission._step_map,
+    SELECT: Mission._step_select,
+    FINAL: Mission._step_final,
+    HOLD: Mission._step_hold,
+    ABORTED: Mission._step_aborted,
+}

@@ -1,0 +1,928 @@
+"""Unit tests of the pure mission core (services/flight/mission.py).
+
+A kinematic stand-in vehicle (below) follows the mission's commands exactly, so whole phases
+run through the core in simulated time; the adapter tests fly the real MAVLink simulator.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from services.flight import mission as M
+from services.flight.geometry import R_BODYXY_CAMXY_NADIR, camera_offset_to_map, rot2
+from shared_schema.classes import GRASS, HARD_LAND, PAVED, SAND, WATER
+from shared_schema.messages import PHASES
+
+
+
+@dataclasses.dataclass
+class KinematicVehicle:
+    pos: np.ndarray = dataclasses.field(default_factory=lambda: np.array([0.0, 0.0, 0.0]))
+    vel: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    yaw: float = 0.0
+    armed: bool = False
+    in_air: bool = False
+    battery: float = 0.9
+    mode: str = "hold"  # hold | velocity | position | takeoff | land | rtl
+    target: np.ndarray | None = None
+    speed_m_s: float = 5.0
+    ground_z: float = 0.0
+
+    def apply(self, cmds) -> None:
+        for c in cmds:
+            if isinstance(c, M.Arm):
+                self.armed = True
+            elif isinstance(c, M.Takeoff):
+                self.mode, self.target = "takeoff", np.array([self.pos[0], self.pos[1], self.ground_z + c.alt_m])
+            elif isinstance(c, M.VelocitySetpoint):
+                self.mode, self.vel = "velocity", np.asarray(c.v_map, dtype=float).copy()
+                if c.yaw_rad is not None:
+                    self.yaw = c.yaw_rad
+            elif isinstance(c, M.PositionSetpoint):
+                self.mode, self.target = "position", np.asarray(c.p_map, dtype=float).copy()
+            elif isinstance(c, M.Hold):
+                self.mode, self.vel = "hold", np.zeros(3)
+            elif isinstance(c, M.Land):
+                self.mode = "land"
+            elif isinstance(c, M.ReturnToLaunch):
+                self.mode = "rtl"
+            elif isinstance(c, M.Disarm):
+                if not self.in_air:
+                    self.armed = False
+
+    def step(self, dt: float) -> None:
+        if not self.armed:
+            return
+        if self.mode in ("takeoff", "position"):
+            d = self.target - self.pos
+            n = float(np.linalg.norm(d))
+            self.vel = d / n * min(self.speed_m_s, n / dt) if n > 1e-9 else np.zeros(3)
+        elif self.mode == "land":
+            self.vel = np.array([0.0, 0.0, -0.7])
+        elif self.mode == "rtl":
+            d = np.array([0.0, 0.0, self.pos[2]]) - self.pos
+            d[2] = -0.7 if math.hypot(*self.pos[:2]) < 0.5 else 0.0
+            self.vel = d
+        elif self.mode == "hold":
+            self.vel = np.zeros(3)
+        self.pos = self.pos + self.vel * dt
+        if self.pos[2] <= self.ground_z:
+            self.pos[2] = self.ground_z
+            if self.vel[2] <= 0:
+                self.in_air = False
+                self.vel = np.zeros(3)
+        elif self.pos[2] > self.ground_z + 0.05:
+            self.in_air = True
+
+
+class Rig:
+    """Clock + mission + kinematic vehicle. ``run(seconds)`` ticks at ``rate_hz`` sending
+    telemetry (and, with ``odom=True``, odometry) each tick; every command is recorded."""
+
+    def __init__(self, cfg: M.MissionConfig | None = None, rate_hz: float = 10.0, **vehicle) -> None:
+        self.cfg = cfg or M.MissionConfig()
+        self.mission = M.Mission(self.cfg)
+        self.vehicle = KinematicVehicle(**vehicle)
+        self.t = 0.0
+        self.dt = 1.0 / rate_hz
+        self.log: list[tuple[float, object]] = []
+        self.odom = True
+        self.odom_offset = np.zeros(3)  # LIO map = autopilot map + offset
+        self.periodic: list = []  # callables (rig) -> event | None, sent every tick
+
+    @property
+    def phase(self) -> str:
+        return self.mission.phase
+
+    def send(self, ev) -> list:
+        cmds = self.mission.handle(ev)
+        self.vehicle.apply(cmds)
+        self.log.extend((self.t, c) for c in cmds)
+        return cmds
+
+    def telemetry(self) -> M.Telemetry:
+        v = self.vehicle
+        return M.Telemetry(self.t, v.pos.copy(), v.vel.copy(), v.yaw, v.armed, v.in_air, not v.in_air, v.battery)
+
+    def alive(self, *names: str, alive: bool = True) -> None:
+        for n in names:
+            self.send(M.ServiceAlive(self.t, n, alive))
+
+    def tick(self) -> list:
+        out = []
+        self.vehicle.step(self.dt)
+        self.t = round(self.t + self.dt, 9)
+        out += self.send(self.telemetry())
+        if self.odom:
+            out += self.send(M.Odometry(self.t, self.vehicle.pos + self.odom_offset, self.vehicle.yaw))
+        for f in self.periodic:
+            ev = f(self)
+            if ev is not None:
+                out += self.send(ev)
+        out += self.send(M.Tick(self.t))
+        return out
+
+    def run(self, seconds: float) -> list:
+        out = []
+        for _ in range(int(round(seconds / self.dt))):
+            out += self.tick()
+        return out
+
+    def run_until(self, cond, max_s: float, what: str = "") -> list:
+        out = []
+        n = int(round(max_s / self.dt))
+        for _ in range(n):
+            out += self.tick()
+            if cond(self):
+                return out
+        raise AssertionError(f"not reached within {max_s} s: {what}; phase {self.phase} ({self.mission.reason})")
+
+    def phase_changes(self) -> list[M.PhaseChanged]:
+        return [c for _, c in self.log if isinstance(c, M.PhaseChanged)]
+
+    def of(self, kind, cmds=None) -> list:
+        src = cmds if cmds is not None else [c for _, c in self.log]
+        return [c for c in src if isinstance(c, kind)]
+
+    def airborne_at(self, phase_cond=M.SEARCH) -> None:
+        """Bring the mission to SEARCH at search altitude (vision and mapping alive)."""
+        self.alive("vision", "mapping")
+        self.run_until(lambda r: r.phase == phase_cond and r.mission._height() >= r.cfg.search_alt_m - 0.3,
+                       max_s=120, what="at search altitude")
+
+
+def candidate(cid: int, class_id: int, area_m2: float | None, offset_m=(0.0, 0.0), area_px: int = 5000,
+              centroid_px=(320.0, 240.0)) -> M.CandidateInfo:
+    return M.CandidateInfo(id=cid, class_id=class_id, area_px=area_px, area_m2=area_m2,
+                           centroid_px=np.asarray(centroid_px, float), bbox_xywh=np.array([300, 220, 40, 40]),
+                           offset_m=None if offset_m is None else np.asarray(offset_m, float))
+
+
+def candidates(t: float, cands, seq: int = 1, altitude_m: float | None = None) -> M.Candidates:
+    return M.Candidates(t, seq, 640, 480, list(cands), altitude_m)
+
+
+def site(x: float, y: float, z: float = 0.0, score: float = 10.0, yaw: float = 0.3) -> M.Site:
+    return M.Site(np.array([x, y, z]), score, yaw)
+
+
+# ---- scenario helpers ------------------------------------------------------------------------
+
+FAST = dict(search_alt_m=20.0, map_alt_m=8.0, map_min_alt_m=7.0, map_min_time_s=2.0)
+
+
+def cam_offset(r: Rig, target_xy) -> np.ndarray:
+    """Ground offset of a map point from the vehicle, in camera axes (inverse of the mount)."""
+    off_map = np.asarray(target_xy, float) - r.vehicle.pos[:2]
+    return R_BODYXY_CAMXY_NADIR.T @ (rot2(-r.vehicle.yaw) @ off_map)
+
+
+class Scenario(Rig):
+    """A world with one paved area at ``target`` (autopilot map) and, in the LIO map, a landing
+    site on it; vision and mapping publish every tick while their flags are set."""
+
+    def __init__(self, cfg=None, target=(20.0, 10.0), odom_offset=(0.0, 0.0, 0.0), site_score=10.0,
+                 n_points=5000, **vehicle):
+        super().__init__(cfg or M.MissionConfig(**FAST), **vehicle)
+        self.target = np.asarray(target, float)
+        self.odom_offset = np.asarray(odom_offset, float)
+        self.track_state: str | None = "TRACKING"
+        self.publish_candidates = True
+        self.extra_sites: list[M.Site] = []
+        self.site_score = site_score
+        self.n_points = n_points
+        self.publish_sites = True
+        self.periodic += [Scenario._cands, Scenario._track, Scenario._sites]
+
+    def site_lio(self) -> np.ndarray:
+        return np.array([*(self.target + self.odom_offset[:2]), self.odom_offset[2]])
+
+    def _cands(self):
+        if not self.publish_candidates:
+            return None
+        return candidates(self.t, [candidate(7, PAVED, 60.0, offset_m=cam_offset(self, self.target))])
+
+    def _track(self):
+        m = self.mission
+        if self.track_state is None or m._request_id == 0:
+            return None
+        off = cam_offset(self, self.target) if self.track_state == "TRACKING" else None
+        return M.Track(self.t, self.track_state, off, request_id=m._request_id)
+
+    def _sites(self):
+        if not self.publish_sites:
+            return None
+        sites = [M.Site(self.site_lio(), self.site_score, 0.3)] + list(self.extra_sites)
+        return M.LandingSites(self.t, sites, n_map_points=self.n_points)
+
+    def to_phase(self, phase: str, max_s: float = 200.0) -> None:
+        if not self.mission._alive:
+            self.alive("vision", "mapping")
+        self.run_until(lambda r: r.phase == phase, max_s=max_s, what=f"phase {phase}")
+
+
+def vel_cmds(cmds) -> list[M.VelocitySetpoint]:
+    return [c for c in cmds if isinstance(c, M.VelocitySetpoint)]
+
+
+# ---- config ----------------------------------------------------------------------------------
+
+
+def test_phase_names_are_the_schema_phases():
+    assert (M.PREFLIGHT, M.TAKEOFF, M.SEARCH, M.APPROACH, M.MAP, M.SELECT, M.FINAL, M.HOLD, M.RETURN,
+            M.LANDED, M.DISARMED, M.ABORTED, M.FAILED) == PHASES
+
+
+@pytest.mark.parametrize(
+    "values, key",
+    [
+        ({"search_alt": 30.0}, "search_alt"),
+        ({"map_alt_m": 40.0}, "map_alt_m"),
+        ({"approach_gain_per_s": -1.0}, "approach_gain_per_s"),
+        ({"final_timeout_s": float("nan")}, "final_timeout_s"),
+        ({"search_pattern": "spiral"}, "search_pattern"),
+        ({"mapping_lost_action": "hover"}, "mapping_lost_action"),
+        ({"descent_slow_m_s": 2.0}, "descent_slow_m_s"),
+    ],
+)
+def test_config_refuses_bad_values_naming_the_key(values, key):
+    with pytest.raises(M.MissionConfigError, match=key):
+        M.MissionConfig.from_dict(values)
+
+
+def test_config_from_dict_round_trip():
+    cfg = M.MissionConfig.from_dict({"require_approval": True, "camera_R_bodyxy_camxy": [[1, 0], [0, 1]]})
+    assert cfg.require_approval and cfg.camera_R_bodyxy_camxy == ((1.0, 0.0), (0.0, 1.0))
+
+
+# ---- preflight and takeoff -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "alive, telemetry, battery, cfg, expect_phase, problem",
+    [
+        ((), True, 0.9, {}, M.PREFLIGHT, "vision not alive"),
+        (("vision",), True, 0.9, {}, M.PREFLIGHT, "mapping not alive"),
+        (("vision", "mapping"), False, 0.9, {}, M.PREFLIGHT, "no fresh telemetry"),
+        (("vision", "mapping"), True, 0.3, {}, M.PREFLIGHT, "battery"),
+        (("vision", "mapping"), True, 0.9, {}, M.TAKEOFF, None),
+        (("vision",), True, 0.9, {"require_mapping": False}, M.TAKEOFF, None),
+    ],
+)
+def test_preflight_checks(alive, telemetry, battery, cfg, expect_phase, problem):
+    r = Rig(M.MissionConfig(**cfg), battery=battery)
+    r.alive(*alive)
+    for _ in range(5):
+        r.t += 0.1
+        if telemetry:
+            r.send(r.telemetry())
+        out = r.send(M.Tick(r.t))
+        if r.phase != M.PREFLIGHT:
+            break
+    assert r.phase == expect_phase, f"{r.phase}: {r.mission.reason}"
+    if problem is not None:
+        assert problem in (r.mission._preflight_problem() or ""), r.mission._preflight_problem()
+    else:
+        assert [type(c) for c in out] == [M.PhaseChanged, M.Arm, M.Takeoff]
+        assert r.of(M.Takeoff)[0].alt_m == r.cfg.takeoff_alt_m
+
+
+def test_preflight_airborne_start_goes_straight_to_search():
+    r = Rig(pos=np.array([0.0, 0.0, 25.0]), armed=True, in_air=True)
+    r.alive("vision", "mapping")
+    r.tick()
+    assert r.phase == M.SEARCH and "airborne" in r.mission.reason
+    assert not r.of(M.Arm) and not r.of(M.Takeoff)
+    assert r.mission._height() == pytest.approx(25.0, abs=0.6), "airborne start: map origin is the ground"
+
+
+def test_takeoff_then_search_at_search_altitude():
+    r = Rig(M.MissionConfig(**FAST))
+    r.alive("vision", "mapping")
+    r.run_until(lambda r: r.phase == M.SEARCH, 20, "search")
+    assert r.mission._height() >= r.cfg.takeoff_alt_m - r.cfg.alt_tolerance_m
+    r.run(8)
+    sp = r.of(M.PositionSetpoint)[-1]
+    assert sp.p_map[2] == pytest.approx(r.cfg.search_alt_m), "search flies at search altitude"
+    assert r.vehicle.pos[2] == pytest.approx(r.cfg.search_alt_m, abs=0.5)
+
+
+# ---- search ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "cands, expect_id, why",
+    [
+        ([candidate(1, GRASS, 400.0), candidate(2, PAVED, 20.0)], 2, "class priority beats area"),
+        ([candidate(1, HARD_LAND, 30.0), candidate(2, SAND, 900.0)], 1, "hard land before sand"),
+        ([candidate(1, PAVED, 30.0, (5, 0)), candidate(2, PAVED, 60.0, (5, 0))], 2, "larger area"),
+        ([candidate(1, PAVED, 50.0, (60, 0)), candidate(2, PAVED, 50.0, (2, 0))], 2, "nearer"),
+        ([candidate(1, WATER, 900.0), candidate(2, GRASS, 10.0)], 2, "water is not landable"),
+        ([candidate(1, PAVED, 1.0), candidate(2, SAND, 10.0)], 2, "too small is skipped"),
+        ([candidate(1, WATER, 900.0), candidate(2, PAVED, 1.0)], None, "nothing usable"),
+        ([candidate(1, PAVED, None, None, area_px=300), candidate(2, GRASS, None, None, area_px=9000)], 2,
+         "pixel area floor without ground area"),
+    ],
+)
+def test_candidate_choice(cands, expect_id, why):
+    r = Rig(pos=np.array([0.0, 0.0, 20.0]), armed=True, in_air=True, cfg=M.MissionConfig(**FAST))
+    r.alive("vision", "mapping")
+    r.tick()
+    assert r.phase == M.SEARCH
+    r.send(candidates(r.t, cands, seq=42))
+    out = r.send(M.Tick(r.t))
+    reqs = r.of(M.RequestTrack, out)
+    if expect_id is None:
+        assert r.phase == M.SEARCH and not reqs, why
+    else:
+        assert r.phase == M.APPROACH, why
+        assert reqs and reqs[0].candidate_id == expect_id and reqs[0].candidates_seq == 42, why
+
+
+def test_candidates_ignored_below_search_altitude():
+    r = Rig(pos=np.array([0.0, 0.0, 10.0]), armed=True, in_air=True, cfg=M.MissionConfig(**FAST))
+    r.alive("vision", "mapping")
+    r.tick()
+    r.send(candidates(r.t, [candidate(1, PAVED, 50.0)]))
+    r.send(M.Tick(r.t))
+    assert r.phase == M.SEARCH, "a candidate seen during the climb must wait for search altitude"
+
+
+def test_stale_candidates_are_not_used():
+    r = Rig(pos=np.array([0.0, 0.0, 20.0]), armed=True, in_air=True, cfg=M.MissionConfig(**FAST))
+    r.alive("vision", "mapping")
+    r.tick()
+    r.send(candidates(r.t - 5.0, [candidate(1, PAVED, 50.0)]))
+    r.send(M.Tick(r.t))
+    assert r.phase == M.SEARCH
+
+
+@pytest.mark.parametrize("pattern", ["expanding_square", "lawnmower"])
+def test_search_pattern_waypoints(pattern):
+    wps = M.search_waypoints(pattern, 10.0, 40.0)
+    assert np.allclose(wps[0], 0.0), "starts over the origin"
+    arr = np.array(wps)
+    assert np.max(np.abs(arr)) <= 40.0 + 1e-9, "stays within the extent"
+    steps = np.linalg.norm(np.diff(arr, axis=0), axis=1)
+    assert np.all(steps > 0)
+    if pattern == "expanding_square":
+        assert np.allclose(steps[:6], [10, 10, 20, 20, 30, 30]), steps[:6]
+    else:
+        ys = sorted(set(np.round(arr[1:, 1], 6)))
+        assert np.allclose(np.diff(ys), 10.0) and len(ys) == 9, ys
+
+
+def test_search_flies_the_pattern_and_returns_when_done():
+    cfg = M.MissionConfig(**FAST, search_leg_m=10.0, search_extent_m=20.0, search_timeout_s=500.0)
+    r = Rig(cfg, pos=np.array([5.0, -3.0, 20.0]), armed=True, in_air=True)
+    r.airborne_at()
+    origin = np.array([5.0, -3.0])
+    track = []
+    r.periodic.append(lambda r: track.append(r.vehicle.pos.copy()))
+    r.run_until(lambda r: r.phase == M.RETURN, 200, "pattern done")
+    track = np.array(track)
+    for wp in M.search_waypoints("expanding_square", 10.0, 20.0):
+        d = np.min(np.linalg.norm(track[:, :2] - (origin + wp), axis=1))
+        assert d <= cfg.waypoint_tolerance_m, f"waypoint {wp} missed by {d:.1f} m"
+    assert np.allclose(track[:, 2], cfg.search_alt_m, atol=0.5), "the pattern is flown at search altitude"
+    assert r.of(M.ReturnToLaunch) and "without a candidate" in r.mission.reason
+
+
+# ---- approach --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "yaw, off_cam, expect_dir",
+    [
+        (0.0, (1.0, 0.0), (0.0, -1.0)),  # facing east, target right in the image -> south
+        (0.0, (0.0, -1.0), (1.0, 0.0)),  # facing east, target up in the image -> east (ahead)
+        (math.pi / 2, (1.0, 0.0), (1.0, 0.0)),  # facing north, right -> east
+        (math.pi, (0.0, 1.0), (1.0, 0.0)),  # facing west, target below image centre -> east (behind)
+    ],
+)
+def test_approach_velocity_is_gain_times_offset_in_map_axes(yaw, off_cam, expect_dir):
+    cfg = M.MissionConfig(**FAST)
+    r = Rig(cfg, pos=np.array([0.0, 0.0, 20.0]), armed=True, in_air=True, yaw=yaw)
+    r.alive("vision", "mapping")
+    r.tick()
+    r.send(candidates(r.t, [candidate(1, PAVED, 50.0)]))
+    r.send(M.Tick(r.t))
+    assert r.phase == M.APPROACH
+    off = np.asarray(off_cam) * 2.0  # 2 m: inside the descent gate, below the speed limit
+    r.send(M.Track(r.t, "TRACKING", off, request_id=r.mission._request_id))
+    v = vel_cmds(r.send(M.Tick(r.t)))[-1].v_map
+    assert np.allclose(v[:2], cfg.approach_gain_per_s * 2.0 * np.asarray(expect_dir), atol=1e-9), v
+    assert v[2] < 0, "descends toward map altitude while close"
+    np.testing.assert_allclose(camera_offset_to_map(off, yaw), 2.0 * np.asarray(expect_dir), atol=1e-9)
+
+
+def test_approach_clips_speed_and_does_not_descend_when_far():
+    cfg = M.MissionConfig(**FAST)
+    r = Rig(cfg, pos=np.array([0.0, 0.0, 20.0]), armed=True, in_air=True)
+    r.alive("vision", "mapping")
+    r.tick()
+    r.send(candidates(r.t, [candidate(1, PAVED, 50.0)]))
+    r.send(M.Tick(r.t))
+    r.send(M.Track(r.t, "TRACKING", np.array([30.0, -40.0]), request_id=r.mission._request_id))
+    v = vel_cmds(r.send(M.Tick(r.t)))[-1].v_map
+    assert np.linalg.norm(v[:2]) == pytest.approx(cfg.approach_max_xy_speed_m_s, rel=1e-9), v
+    assert v[2] == pytest.approx(0.0), "no descent while 50 m off"
+    direction = camera_offset_to_map(np.array([30.0, -40.0]), 0.0)
+    assert np.dot(v[:2], direction) / (np.linalg.norm(v[:2]) * np.linalg.norm(direction)) == pytest.approx(1.0)
+
+
+def test_approach_ignores_tracks_of_other_requests_and_hovers_without_track():
+    r = Rig(M.MissionConfig(**FAST), pos=np.array([0.0, 0.0, 20.0]), armed=True, in_air=True)
+    r.alive("vision", "mapping")
+    r.tick()
+    r.send(candidates(r.t, [candidate(1, PAVED, 50.0)]))
+    r.send(M.Tick(r.t))
+    r.send(M.Track(r.t, "TRACKING", np.array([5.0, 0.0]), request_id=r.mission._request_id + 7))
+    v = vel_cmds(r.send(M.Tick(r.t)))[-1].v_map
+    assert np.allclose(v, 0.0), f"hover until our own track arrives, got {v}"
+    r.send(M.Track(r.t, "LOST", None, request_id=r.mission._request_id + 7))
+    assert r.phase == M.APPROACH, "a LOST of another request is not ours"
+
+
+def test_full_flight_phases_and_landing_on_the_lio_site():
+    r = Scenario(odom_offset=(3.0, -2.0, 0.5))
+    r.to_phase(M.DISARMED, max_s=300)
+    seq = [c.new for c in r.phase_changes()]
+    assert seq == [M.TAKEOFF, M.SEARCH, M.APPROACH, M.MAP, M.SELECT, M.FINAL, M.LANDED, M.DISARMED], seq
+    # FINAL steered in the LIO frame: the vehicle is over the site in that frame
+    err = np.linalg.norm(r.vehicle.pos[:2] + r.odom_offset[:2] - r.site_lio()[:2])
+    assert err <= r.cfg.final_xy_tolerance_m, f"landed {err:.2f} m from the site"
+    assert r.of(M.RequestTrack)[0].candidate_id == 7
+    assert r.of(M.StopTrack), "tracking is stopped once the map is up"
+    assert r.of(M.Land) and r.of(M.Disarm)
+    # every velocity command respects the configured limits
+    for v in (c.v_map for c in r.of(M.VelocitySetpoint)):
+        assert np.linalg.norm(v[:2]) <= r.cfg.max_xy_speed_m_s + 1e-9, v
+        assert -r.cfg.max_down_speed_m_s - 1e-9 <= v[2] <= r.cfg.max_up_speed_m_s + 1e-9, v
+    finals = [c for t, c in r.log if isinstance(c, M.VelocitySetpoint) and c.yaw_rad == pytest.approx(0.3)]
+    assert finals, "FINAL holds the site's landing yaw"
+
+
+# ---- track lost ------------------------------------------------------------------------------
+
+
+def test_track_lost_holds_and_resumes_on_reacquisition():
+    r = Scenario()
+    r.to_phase(M.APPROACH)
+    r.run(2)
+    n_req = len(r.of(M.RequestTrack))
+    r.track_state = "LOST"
+    r.tick()
+    assert r.phase == M.HOLD and r.mission.state().hold_kind == "track_lost"
+    assert isinstance(r.log[-1][1], (M.Hold, M.PhaseChanged)) and r.of(M.Hold)
+    r.run(2)
+    assert r.phase == M.HOLD
+    r.track_state = "TRACKING"
+    out = r.tick()
+    assert r.phase == M.APPROACH and "reacquired" in r.mission.reason
+    assert len(r.of(M.RequestTrack)) == n_req, "resuming does not re-request the track"
+    assert vel_cmds(out), "servoing resumes at once"
+
+
+def test_track_lost_timeout_searches_elsewhere_and_excludes_the_area():
+    cfg = M.MissionConfig(**FAST, track_lost_timeout_s=3.0)
+    r = Scenario(cfg)
+    r.to_phase(M.APPROACH)
+    r.run(1)
+    r.track_state = "LOST"
+    r.run(4)
+    assert r.phase == M.SEARCH and r.mission.state().search_round == 2, r.mission.reason
+    assert r.of(M.StopTrack)
+    # the same area is offered again: it must not be chosen
+    r.track_state = None
+    r.run(10)
+    assert r.phase == M.SEARCH, "an area that failed is not approached again"
+
+
+# ---- map and select --------------------------------------------------------------------------
+
+
+def test_map_waits_min_time_and_descends_slowly():
+    r = Scenario()
+    r.to_phase(M.MAP)
+    t0 = r.t
+    out = r.run_until(lambda r: r.phase == M.SELECT, 20, "select")
+    assert r.t - t0 >= r.cfg.map_min_time_s - 1e-6
+    vz = [c.v_map[2] for c in vel_cmds(out)]
+    assert min(vz) >= -r.cfg.map_descent_speed_m_s - 1e-9, min(vz)
+
+
+def test_map_timeout_without_sites_searches_elsewhere_then_returns():
+    cfg = M.MissionConfig(**FAST, map_timeout_s=3.0, max_search_rounds=2)
+    r = Scenario(cfg)
+    r.publish_sites = False
+    r.to_phase(M.MAP)
+    r.run(4)
+    assert r.phase == M.SEARCH and "no landing site" in r.mission.reason
+    # a second area far away: found, approached, mapped, again without sites -> return
+    r.target = np.array([-40.0, 30.0])
+    r.to_phase(M.MAP, max_s=200)
+    r.run(4)
+    assert r.phase == M.RETURN and "search rounds" in r.mission.reason
+    assert r.of(M.ReturnToLaunch)
+
+
+def test_select_without_approval_goes_final_on_best_site():
+    r = Scenario()
+    r.extra_sites = [M.Site(r.site_lio() + np.array([3.0, 0.0, 0.0]), 50.0, 1.0)]
+    r.to_phase(M.FINAL)
+    assert np.allclose(r.mission._site.position, r.site_lio() + np.array([3.0, 0.0, 0.0])), "highest score wins"
+
+
+def test_approval_gating():
+    r = Scenario(M.MissionConfig(**FAST, require_approval=True))
+    r.extra_sites = [M.Site(r.site_lio() + np.array([3.0, 0.0, 0.0]), 5.0, 1.0)]
+    r.to_phase(M.SELECT)
+    r.run(3)
+    st = r.mission.state()
+    assert r.phase == M.SELECT and st.awaiting_approval, "no FINAL without approval"
+    assert np.allclose(st.target_map, r.site_lio())
+    r.send(M.OperatorCommand(r.t, "reject"))
+    r.run(1)
+    st = r.mission.state()
+    assert st.awaiting_approval and np.allclose(st.target_map[:2], r.site_lio()[:2] + [3.0, 0.0]), \
+        "after a reject the next site is proposed"
+    r.send(M.OperatorCommand(r.t, "approve"))
+    assert r.phase == M.FINAL and "approved" in r.mission.reason
+    assert np.allclose(r.mission._site.position[:2], r.site_lio()[:2] + [3.0, 0.0])
+
+
+def test_approval_timeout_searches_elsewhere():
+    r = Scenario(M.MissionConfig(**FAST, require_approval=True, approval_timeout_s=4.0))
+    r.to_phase(M.SELECT)
+    r.run(5)
+    assert r.phase == M.SEARCH and "no approval" in r.mission.reason
+
+
+def test_approve_without_proposal_is_only_a_notice():
+    r = Scenario()
+    r.to_phase(M.SEARCH)
+    out = r.send(M.OperatorCommand(r.t, "approve"))
+    assert r.phase == M.SEARCH and r.of(M.Notice, out)
+
+
+# ---- final -----------------------------------------------------------------------------------
+
+
+def test_descent_profile_slows_near_the_ground():
+    cfg = M.MissionConfig()
+    hs = np.linspace(0.0, 20.0, 201)
+    v = np.array([M.descent_speed_m_s(h, cfg) for h in hs])
+    assert np.all(np.diff(v) >= -1e-12), "speed never grows toward the ground"
+    assert v[0] == pytest.approx(cfg.descent_slow_m_s) and v[-1] == pytest.approx(cfg.descent_fast_m_s)
+    assert M.descent_speed_m_s(1.0, cfg) < 0.5 * M.descent_speed_m_s(10.0, cfg)
+
+
+def test_final_descent_commands_slow_down_and_hand_over():
+    r = Scenario()
+    r.to_phase(M.FINAL)
+    rows = []
+    while r.phase == M.FINAL and r.t < 400:
+        out = r.tick()
+        vs = vel_cmds(out)
+        if vs and r.mission._odom is not None:
+            h = r.mission._odom.position_map[2] - r.site_lio()[2]
+            rows.append((h, -vs[-1].v_map[2]))
+    rows = np.array(rows)
+    high = rows[rows[:, 0] > 6.0][:, 1]
+    low = rows[(rows[:, 0] < 2.0) & (rows[:, 1] > 0)][:, 1]
+    assert high.size and low.size, rows[:5]
+    assert low.max() < high.min(), f"near the ground {low.max():.2f} m/s vs high {high.min():.2f} m/s"
+    lands = [t for t, c in r.log if isinstance(c, M.Land)]
+    assert lands, "Land hands the touchdown to the autopilot"
+    assert r.phase == M.LANDED or r.phase == M.DISARMED
+
+
+def test_final_holds_altitude_until_over_the_site():
+    r = Scenario()
+    r.to_phase(M.FINAL)
+    r.mission._site = dataclasses.replace(r.mission._site, position=r.mission._site.position + [6.0, 0, 0])
+    v = vel_cmds(r.tick())[-1].v_map
+    assert v[2] == pytest.approx(0.0) and v[0] > 0, f"moves over first, no descent while 6 m off: {v}"
+    assert np.linalg.norm(v[:2]) <= r.cfg.final_max_xy_speed_m_s + 1e-9
+
+
+def _in_final_low(r: Scenario, height_m: float = 4.0) -> None:
+    r.to_phase(M.FINAL)
+    r.run_until(lambda r: r.vehicle.pos[2] <= height_m, 60, "low in FINAL")
+
+
+@pytest.mark.parametrize(
+    "spoil, reason",
+    [
+        ("vanish", "no longer in landing_sites"),
+        ("score", "score fell"),
+        ("moved", "no longer in landing_sites"),
+        ("person", "person entered"),
+        ("obstacle", "obstacle entered"),
+    ],
+)
+def test_final_aborts_and_climbs_when_the_site_becomes_invalid(spoil, reason):
+    r = Scenario()
+    alt_site = M.Site(r.site_lio() + np.array([15.0, 0.0, 0.0]), 4.0, 0.0)
+    r.extra_sites = [alt_site]
+    _in_final_low(r)
+    if spoil == "vanish":
+        r.publish_sites = False
+        r.send(M.LandingSites(r.t, [alt_site], n_map_points=5000))
+        r.send(M.LandingSites(r.t, [alt_site], n_map_points=5000))
+    elif spoil == "score":
+        r.site_score = 2.0  # from 10: below half
+        r.tick()
+    elif spoil == "moved":
+        r.send(M.LandingSites(r.t, [M.Site(r.site_lio() + [2.5, 0, 0], 10.0), alt_site]))
+        r.send(M.LandingSites(r.t, [M.Site(r.site_lio() + [2.5, 0, 0], 10.0), alt_site]))
+    else:
+        r.send(M.Hazard(r.t, spoil, r.site_lio() + np.array([1.0, 0.5, 0.0]), 0.4))
+    assert r.phase == M.ABORTED and reason in r.mission.reason, r.mission.reason
+    h0 = r.mission._height()
+    r.publish_sites = True
+    out = r.run(1)
+    assert vel_cmds(out) and all(c.v_map[2] > 0 for c in vel_cmds(out)), "abort climbs"
+    r.run_until(lambda r: r.phase != M.ABORTED, 20, "climb done")
+    assert r.mission._height() >= min(h0 + r.cfg.abort_climb_m, r.cfg.search_alt_m) - r.cfg.alt_tolerance_m
+    r.run_until(lambda r: r.phase == M.FINAL, 20, "next site")
+    assert np.allclose(r.mission._site.position, alt_site.position), "the spoiled site is not chosen again"
+
+
+def test_final_single_missing_update_or_far_hazard_does_not_abort():
+    r = Scenario()
+    _in_final_low(r)
+    r.send(M.LandingSites(r.t, [], n_map_points=5000))
+    r.send(M.Hazard(r.t, "person", r.site_lio() + np.array([8.0, 0.0, 0.0]), 0.5))
+    r.tick()
+    assert r.phase == M.FINAL, r.mission.reason
+
+
+def test_final_stale_or_degenerate_odometry_holds_then_aborts():
+    r = Scenario(M.MissionConfig(**FAST, odometry_lost_timeout_s=2.0))
+    _in_final_low(r, 5.0)
+    r.odom = False
+    out = r.run(1.0)
+    assert r.phase == M.FINAL and np.allclose(vel_cmds(out)[-1].v_map, 0.0), "stale odometry: hover"
+    r.run(2.0)
+    assert r.phase == M.ABORTED and "odometry" in r.mission.reason
+    r2 = Scenario()
+    _in_final_low(r2, 5.0)
+    r2.odom = False
+    r2.send(M.Odometry(r2.t, r2.vehicle.pos, 0.0, degenerate=True))
+    v = vel_cmds(r2.send(M.Tick(r2.t)))[-1].v_map
+    assert np.allclose(v, 0.0), "degenerate odometry is not flown on"
+
+
+# ---- failsafes -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("phase", [M.SEARCH, M.APPROACH, M.MAP])
+def test_vision_lost_holds_and_resumes_when_back(phase):
+    r = Scenario()
+    r.to_phase(phase)
+    r.alive("vision", alive=False)
+    assert r.phase == M.HOLD and r.mission.state().hold_kind == "vision_lost"
+    assert isinstance(r.of(M.Hold)[-1], M.Hold)
+    r.run(2)
+    r.alive("vision")
+    assert r.phase == phase and "vision back" in r.mission.reason
+
+
+def test_vision_lost_timeout_climbs_and_searches_again():
+    r = Scenario(M.MissionConfig(**FAST, vision_lost_timeout_s=3.0))
+    r.to_phase(M.MAP)
+    r.publish_candidates = False
+    r.track_state = None
+    r.alive("vision", alive=False)
+    r.run(4)
+    assert r.phase == M.SEARCH and "vision still gone" in r.mission.reason
+    r.run(10)
+    assert r.vehicle.pos[2] == pytest.approx(r.cfg.search_alt_m, abs=0.5), "climbed back to search altitude"
+
+
+@pytest.mark.parametrize("action, phase, cmd", [("land", M.FINAL, M.Land), ("return", M.RETURN, M.ReturnToLaunch)])
+def test_mapping_lost_holds_then_lands_or_returns(action, phase, cmd):
+    r = Scenario(M.MissionConfig(**FAST, mapping_lost_timeout_s=3.0, mapping_lost_action=action))
+    r.to_phase(M.MAP)
+    r.alive("mapping", alive=False)
+    assert r.phase == M.HOLD and r.mission.state().hold_kind == "mapping_lost"
+    r.run(4)
+    assert r.phase == phase and "mapping still gone" in r.mission.reason
+    assert isinstance(r.of(cmd)[-1], cmd)
+    r.run_until(lambda r: r.phase in (M.LANDED, M.DISARMED), 200, "down")
+
+
+def test_mapping_back_in_time_resumes():
+    r = Scenario(M.MissionConfig(**FAST, mapping_lost_timeout_s=5.0))
+    r.to_phase(M.SELECT)
+    r.alive("mapping", alive=False)
+    r.run(2)
+    r.alive("mapping")
+    assert r.phase == M.SELECT
+
+
+def test_link_lost_stops_commanding_and_restore_holds():
+    r = Scenario()
+    r.to_phase(M.APPROACH)
+    out = r.send(M.LinkLost(r.t, "heartbeat timeout"))
+    assert r.of(M.Notice, out) and "link lost" in r.of(M.Notice, out)[0].text
+    out = r.run(3)
+    assert not [c for c in out if isinstance(c, M.VEHICLE_COMMANDS)], "nothing is sent while the link is down"
+    r.send(M.OperatorCommand(r.t, "land_now"))
+    assert r.phase == M.APPROACH, "operator commands are refused while the link is down"
+    out = r.send(M.LinkRestored(r.t))
+    assert r.phase == M.HOLD and r.mission.state().hold_kind == "link" and r.of(M.Hold, out)
+    r.send(M.OperatorCommand(r.t, "resume"))
+    assert r.phase == M.APPROACH
+
+
+def test_battery_low_lands_at_best_known_site_now():
+    r = Scenario()
+    r.to_phase(M.APPROACH)
+    r.run(2)
+    r.vehicle.battery = 0.2
+    r.tick()
+    assert r.phase == M.FINAL and "battery low" in r.mission.reason
+    assert np.allclose(r.mission._site.position, r.site_lio()), "the best site known so far"
+    assert r.of(M.StopTrack)
+    r.run_until(lambda r: r.phase in (M.LANDED, M.DISARMED), 200, "down")
+
+
+@pytest.mark.parametrize("battery, known_site", [(0.2, False), (0.1, True)])
+def test_battery_low_without_site_or_critical_lands_in_place(battery, known_site):
+    r = Scenario()
+    r.publish_sites = known_site
+    r.to_phase(M.SEARCH)
+    r.run(3)
+    r.vehicle.battery = battery
+    out = r.tick()
+    assert r.phase == M.FINAL and "land in place" in r.mission.reason, r.mission.reason
+    assert r.of(M.Land, out)
+
+
+# ---- operator --------------------------------------------------------------------------------
+
+
+def test_operator_abort_climbs_then_holds():
+    r = Scenario()
+    _in_final_low(r, 5.0)
+    r.send(M.OperatorCommand(r.t, "abort"))
+    assert r.phase == M.ABORTED
+    r.run_until(lambda r: r.phase == M.HOLD, 30, "hold after abort")
+    assert r.mission._height() >= r.cfg.search_alt_m - r.cfg.alt_tolerance_m
+    r.send(M.OperatorCommand(r.t, "resume"))
+    assert r.phase == M.SEARCH
+
+
+@pytest.mark.parametrize(
+    "cmd, phase, vehicle_cmd",
+    [("hold", M.HOLD, M.Hold), ("return", M.RETURN, M.ReturnToLaunch), ("land_now", M.FINAL, M.Land)],
+)
+def test_operator_commands_in_flight(cmd, phase, vehicle_cmd):
+    r = Scenario()
+    r.to_phase(M.APPROACH)
+    out = r.send(M.OperatorCommand(r.t, cmd))
+    assert r.phase == phase and r.of(vehicle_cmd, out), (r.phase, out)
+    if cmd == "hold":
+        r.run(3)
+        r.send(M.OperatorCommand(r.t, "resume"))
+        assert r.phase == M.APPROACH
+    else:
+        assert r.of(M.StopTrack, out), "leaving the approach ends the track"
+        r.run_until(lambda r: r.phase in (M.LANDED, M.DISARMED), 300, "down")
+
+
+def test_operator_abort_on_the_ground_and_unknown_command():
+    r = Rig()
+    r.send(M.OperatorCommand(0.0, "abort"))
+    assert r.phase == M.ABORTED
+    out = r.send(M.OperatorCommand(0.1, "self_destruct"))
+    assert r.mission.rejected_inputs.get("OperatorCommand") == 1 and r.of(M.Notice, out)
+
+
+# ---- phase timeouts --------------------------------------------------------------------------
+
+
+def _setup_takeoff_stuck(r):
+    r.vehicle.speed_m_s = 0.0
+    r.alive("vision", "mapping")
+
+
+def _setup_search(r):
+    r.publish_candidates = False
+    r.alive("vision", "mapping")
+
+
+def _setup_approach(r):
+    r.track_state = None
+    r.to_phase(M.APPROACH)
+
+
+def _setup_map(r):
+    r.publish_sites = False
+    r.to_phase(M.MAP)
+
+
+def _setup_select(r):
+    r.site_score = 0.5  # below min_site_score: mapped, but nothing usable
+    r.to_phase(M.SELECT)
+
+
+def _setup_final(r):
+    r.to_phase(M.FINAL)
+    r.mission._site = dataclasses.replace(r.mission._site, position=r.mission._site.position + [40.0, 0, 0])
+    r.extra_sites = [M.Site(r.site_lio() + [40.0, 0, 0], 10.0)]
+
+
+def _setup_hold(r):
+    r.to_phase(M.SEARCH)
+    r.send(M.OperatorCommand(r.t, "hold"))
+
+
+def _setup_aborted(r):
+    r.to_phase(M.MAP)
+    r.send(M.OperatorCommand(r.t, "abort"))
+
+
+def _setup_return(r):
+    r.to_phase(M.SEARCH)
+    r.run(2)
+    r.vehicle.speed_m_s = 0.0
+    r.send(M.OperatorCommand(r.t, "return"))
+
+
+def _setup_landed(r):
+    r.vehicle.apply = lambda cmds, _orig=r.vehicle.apply: _orig([c for c in cmds if not isinstance(c, M.Disarm)])
+    r.to_phase(M.LANDED, max_s=300)
+
+
+@pytest.mark.parametrize(
+    "setup, phase, field, expect",
+    [
+        (lambda r: None, M.PREFLIGHT, "preflight_timeout_s", M.FAILED),
+        (_setup_takeoff_stuck, M.TAKEOFF, "takeoff_timeout_s", M.FAILED),
+        (_setup_search, M.SEARCH, "search_timeout_s", M.RETURN),
+        (_setup_approach, M.APPROACH, "approach_timeout_s", M.SEARCH),
+        (_setup_map, M.MAP, "map_timeout_s", M.SEARCH),
+        (_setup_select, M.SELECT, "select_timeout_s", M.SEARCH),
+        (_setup_final, M.FINAL, "final_timeout_s", M.ABORTED),
+        (_setup_hold, M.HOLD, "hold_timeout_s", M.RETURN),
+        (_setup_aborted, M.ABORTED, "aborted_timeout_s", M.HOLD),
+        (_setup_return, M.RETURN, "return_timeout_s", M.FINAL),
+        (_setup_landed, M.LANDED, "landed_timeout_s", M.LANDED),
+    ],
+)
+def test_every_phase_times_out(setup, phase, field, expect):
+    cfg = M.MissionConfig(**FAST, **{field: 3.0}, min_site_score=1.0)
+    r = Scenario(cfg)
+    setup(r)
+    if r.phase != phase:
+        r.run_until(lambda r: r.phase == phase, 100, phase)
+    since = r.t
+    n_disarm = len(r.of(M.Disarm))
+    r.run_until(lambda r: r.phase != phase or r.t - since > 3.5, 10, "timeout")
+    if expect == phase:  # LANDED re-sends Disarm and stays
+        assert len(r.of(M.Disarm)) > n_disarm, "LANDED timeout re-sends Disarm"
+        return
+    assert r.phase == expect, f"{phase} -> {r.phase}: {r.mission.reason}"
+    assert "timeout" in r.mission.reason, r.mission.reason
+    assert 3.0 - 1e-6 <= r.t - since <= 3.5
+
+
+# ---- bad input -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "event",
+    [
+        M.Telemetry(1.0, np.array([np.nan, 0, 0]), np.zeros(3), 0.0, False, False, True, 0.9),
+        M.Telemetry(1.0, np.zeros(2), np.zeros(3), 0.0, False, False, True, 0.9),
+        M.Odometry(1.0, np.array([0, np.inf, 0]), 0.0),
+        M.Track(1.0, "TRACKING", np.array([np.nan, 1.0])),
+        M.Track(1.0, "FLYING", None),
+        M.Hazard(1.0, "ghost", np.zeros(3)),
+        M.Tick(float("nan")),
+        "not an event",
+    ],
+)
+def test_bad_input_is_refused_and_counted(event):
+    r = Scenario()
+    r.to_phase(M.APPROACH)
+    phase, n = r.phase, sum(r.mission.rejected_inputs.values())
+    out = r.send(event)
+    assert r.phase == phase
+    assert sum(r.mission.rejected_inputs.values()) == n + 1, r.mission.rejected_inputs
+    assert not [c for c in out if isinstance(c, M.VEHICLE_COMMANDS)]
+
+
+def test_clock_never_goes_back():
+    r = Rig()
+    r.send(M.Tick(10.0))
+    r.send(M.Tick(5.0))
+    assert r.mission.now_s == 10.0
