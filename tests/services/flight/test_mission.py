@@ -18,7 +18,6 @@ from shared_schema.classes import GRASS, HARD_LAND, PAVED, SAND, WATER
 from shared_schema.messages import PHASES
 
 
-
 @dataclasses.dataclass
 class KinematicVehicle:
     pos: np.ndarray = dataclasses.field(default_factory=lambda: np.array([0.0, 0.0, 0.0]))
