@@ -83,6 +83,7 @@ class ModelConfig:
     head_channels: int = 64
     mask_size: int = 16  # M: per-RoW mask is M x M over the 127-px RoW window
     row_size: int = TEMPLATE_SIZE  # side of the RoW window, search-crop pixels
+    version: str = ""  # model version string; default <experiment>-<date>
 
     def __post_init__(self) -> None:
         if isinstance(self.backbone, dict):
