@@ -690,3 +690,78 @@ def test_main_runs_standalone_and_talks_mavlink():
         gcs.close()
         out, err = proc.communicate(timeout=10)
     assert proc.returncode == 0, err[-2000:]
+
+
+def test_lockstep_tick_drives_physics_and_reposition_via_command_int():
+    """The runner's way: one loop calls tick(now_s); here simulated time runs faster than real time."""
+    gcs_port = free_udp_port()
+    sim = MultirotorSim(lambda x, y: 0.0, gnss=GnssNoise.perfect())
+    server = SimVehicleServer(sim, ServerConfig(target_port=gcs_port))
+    server.open()
+    gcs = RawGcs(gcs_port, server.local_address[1])
+    gcs.sock.setblocking(False)
+    now = [100.0]
+
+    def advance(seconds: float) -> None:
+        for _ in range(int(round(seconds / 0.02))):
+            now[0] += 0.02
+            server.tick(now[0])
+
+    def command(msg, cmd):
+        gcs.drain()  # the receive buffer overflows with telemetry while time runs fast
+        gcs.send(msg)
+        advance(0.04)
+        gcs.sock.settimeout(0.5)
+        try:
+            return gcs.wait_for("COMMAND_ACK", lambda m: m.command == cmd, timeout_s=1.0)
+        finally:
+            gcs.sock.setblocking(False)
+
+    try:
+        server.tick(now[0])
+        c = gcs.mav.command_long_encode
+        assert command(c(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0), 400).result == 0
+        assert command(c(1, 1, M.MAV_CMD_NAV_TAKEOFF, 0, *([math.nan] * 7)), 22).result == 0
+        advance(5.0)
+        assert sim.time_s == pytest.approx(now[0] - 100.0, abs=DT), (
+            "physics time follows the tick clock, not the wall"
+        )
+        lat, lon, _ = server.config.geo.to_geodetic(np.array([5.0, -4.0, 0.0]))
+        msg = gcs.mav.command_int_encode(
+            1,
+            1,
+            M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            M.MAV_CMD_DO_REPOSITION,
+            0,
+            0,
+            -1.0,
+            1.0,
+            0.0,
+            math.nan,
+            int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
+            4.0,
+        )
+        assert command(msg, M.MAV_CMD_DO_REPOSITION).result == M.MAV_RESULT_ACCEPTED
+        advance(8.0)
+        tr = server.truth()
+        home_z = server.autopilot.home_map_m[2]
+        assert np.allclose(tr.position_map_m[:2], [5.0, -4.0], atol=0.2), tr.position_map_m
+        assert tr.position_map_m[2] - home_z == pytest.approx(4.0, abs=0.2)
+        assert server.mode is FlightMode.HOLD
+    finally:
+        gcs.close()
+        server.stop()
+
+
+def test_battery_discharges_with_thrust():
+    from tools.sim.mavlink_vehicle import BatteryModel
+
+    b = BatteryModel(capacity_mah=5000.0, cells=4)
+    v_full = b.voltage_v
+    for _ in range(600):
+        b.step(0.1, 0.5)  # one minute at half thrust
+    expected_a = b.idle_current_a + b.full_thrust_current_a * 0.5**1.5
+    assert b.current_a == pytest.approx(expected_a)
+    assert b.consumed_mah == pytest.approx(expected_a * 60.0 / 3.6, rel=1e-6)
+    assert 0.9 < b.remaining_frac < 1.0 and b.voltage_v < v_full
