@@ -17,7 +17,15 @@ import pytest
 import zenoh
 from conftest import free_port
 
-from services.runtime import Bus, BusError, Fifo, LivelinessWatcher, ZenohSettings, declare_alive, open_session
+from services.runtime import (
+    Bus,
+    BusError,
+    Fifo,
+    LivelinessWatcher,
+    ZenohSettings,
+    declare_alive,
+    open_session,
+)
 from shared_schema import Keys, decode_as
 from shared_schema.keys import IMU
 from shared_schema.messages import ImuBatch, OperatorCommand
