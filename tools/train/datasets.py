@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from shared_schema.classes import CLASS_INDEX, CLASS_NAMES, NUM_CLASSES, VOID
+from shared_schema.classes import CLASS_INDEX, CLASS_NAMES, NUM_CLASSES, VOID, class_table_digest
 
 logger = logging.getLogger(__name__)
 
@@ -77,18 +77,56 @@ def pair_files(images_dir: Path, masks_dir: Path) -> list[tuple[Path, Path]]:
     return [(images[s], masks[s]) for s in common]
 
 
-def split_pairs(pairs: Sequence[Any], val_fraction: float, seed: int = 0) -> tuple[list[Any], list[Any]]:
-    """Deterministic train/val split: a seeded permutation; at least one val item if 0 < fraction."""
+def split_pairs(
+    pairs: Sequence[Any], val_fraction: float, seed: int = 0, groups: Sequence[Any] | None = None
+) -> tuple[list[Any], list[Any]]:
+    """Deterministic train/val split by a seeded permutation; at least one val item if 0 < fraction.
+
+    groups: one key per pair (e.g. the simulated world an image was rendered in); when given,
+    whole groups go to one side, so near-duplicate views of one world do not sit in both
+    train and val, provided the resulting val share is within 0.5x-2x of val_fraction (too
+    few groups otherwise: it falls back to a per-image split, with a warning).
+    """
     if not 0.0 <= val_fraction < 1.0:
         raise DatasetError(f"val_fraction must be in [0, 1), got {val_fraction}")
-    order = np.random.default_rng(seed).permutation(len(pairs))
-    n_val = int(round(val_fraction * len(pairs)))
-    if val_fraction > 0 and n_val == 0 and len(pairs) > 1:
-        n_val = 1
-    val_idx = set(order[:n_val].tolist())
-    train = [p for i, p in enumerate(pairs) if i not in val_idx]
-    val = [p for i, p in enumerate(pairs) if i in val_idx]
-    return train, val
+    if groups is not None and len(groups) != len(pairs):
+        raise DatasetError(f"{len(groups)} group keys for {len(pairs)} pairs")
+
+    def by_keys(keys: list[Any]) -> tuple[list[Any], list[Any]]:
+        uniq = sorted(set(keys), key=str)
+        order = np.random.default_rng(seed).permutation(len(uniq))
+        n_val = int(round(val_fraction * len(uniq)))
+        if val_fraction > 0 and n_val == 0 and len(uniq) > 1:
+            n_val = 1
+        val_keys = {uniq[i] for i in order[:n_val].tolist()}
+        train = [p for p, k in zip(pairs, keys, strict=True) if k not in val_keys]
+        return train, [p for p, k in zip(pairs, keys, strict=True) if k in val_keys]
+
+    if groups is not None and val_fraction > 0 and len(set(groups)) >= 2:
+        train, val = by_keys(list(groups))
+        share = len(val) / max(1, len(pairs))
+        if 0.5 * val_fraction <= share <= 2.0 * val_fraction:
+            return train, val
+        logger.warning(
+            "split by group would put %.0f %% of the images in val (asked %.0f %%, %d groups); splitting by image",
+            100 * share,
+            100 * val_fraction,
+            len(set(groups)),
+        )
+    return by_keys(list(range(len(pairs))))
+
+
+def sim_groups(pairs: Sequence[tuple[Path, Path]], meta: dict[str, Any]) -> list[str] | None:
+    """Per-pair world key "scenario:seed" from a simulator meta.json's items, or None if unknown."""
+    items = meta.get("items")
+    if not isinstance(items, list):
+        return None
+    by_stem = {}
+    for it in items:
+        if isinstance(it, dict) and "image" in it:
+            by_stem[Path(str(it["image"])).stem] = f"{it.get('scenario')}:{it.get('seed')}"
+    keys = [by_stem.get(img.stem) for img, _ in pairs]
+    return None if any(k is None for k in keys) else keys
 
 
 # --------------------------------------------------------------------------- decoders
@@ -412,6 +450,12 @@ def sim_dataset_pairs(root: Path) -> tuple[list[tuple[Path, Path]], dict[str, An
             raise DatasetError(f"{meta_path}: invalid JSON: {e}") from e
     else:
         logger.warning("%s has no meta.json", root)
+    digest = meta.get("class_table_digest")
+    if digest is not None and digest != class_table_digest():
+        raise DatasetError(
+            f"{root}: dataset class table digest {digest} differs from shared_schema's {class_table_digest()} "
+            f"(dataset classes {meta.get('classes')}); re-render it or map it as a colour dataset"
+        )
     return pairs, meta
 
 

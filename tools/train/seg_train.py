@@ -230,8 +230,15 @@ def build_datasets(
     pairs, meta = pairs_of(root)
     if d.val_root:
         train_pairs, (val_pairs, _) = pairs, pairs_of(Path(d.val_root))
+        split = "val_root"
     else:
-        train_pairs, val_pairs = ds.split_pairs(pairs, d.val_fraction, cfg.train.seed)
+        groups = ds.sim_groups(pairs, meta) if d.type == "sim" else None
+        train_pairs, val_pairs = ds.split_pairs(pairs, d.val_fraction, cfg.train.seed, groups)
+        split = "by image"
+        if groups is not None and val_pairs:
+            world = dict(zip(pairs, groups, strict=True))
+            if not {world[p] for p in val_pairs} & {world[p] for p in train_pairs}:
+                split = "by world (scenario:seed)"
     hw = tuple(cfg.model.input_size_hw)
     common = dict(
         decoder=decoder,
@@ -250,6 +257,7 @@ def build_datasets(
         "num_train": len(train_pairs),
         "num_val": len(val_pairs),
         "void_as_ignore": d.void_as_ignore,
+        "split": split,
         "meta": ds.summarize_meta(meta),
         **decoder.summary(),
     }

@@ -173,3 +173,32 @@ def test_colour_noise_and_brightness_change_pixels():
     spread = np.ptp(np.array(means), axis=0)
     assert spread.min() > 2.0, f"per-channel means hardly vary over draws: spread {spread}"
     json.dumps(ds.summarize_meta({"a": 1, "b": list(range(1000))}))
+
+
+def test_split_by_world_keeps_worlds_apart():
+    pairs = [(f"i{k}", f"l{k}") for k in range(100)]
+    groups = [f"random:{k // 10}" for k in range(100)]  # 10 worlds of 10 views
+    train, val = ds.split_pairs(pairs, 0.1, seed=0, groups=groups)
+    world = dict(zip(pairs, groups, strict=True))
+    assert len(val) == 10 and len({world[p] for p in val}) == 1, (
+        f"val worlds {sorted({world[p] for p in val})}"
+    )
+    assert not {world[p] for p in val} & {world[p] for p in train}, "a world is in both train and val"
+    # two worlds only: one world would be 50 % val, so it falls back to a per-image split
+    train, val = ds.split_pairs(pairs, 0.1, seed=0, groups=[f"w{k % 2}" for k in range(100)])
+    assert len(val) == 10 and len(train) == 90
+
+
+def test_sim_meta_groups_and_class_table_check(tmp_path):
+    root = ds.write_synthetic_sim_dataset(tmp_path / "sim", 4, (64, 96), seed=1)
+    pairs, _ = ds.sim_dataset_pairs(root)
+    meta = {
+        "items": [
+            {"image": f"images/{p[0].stem}.png", "scenario": "s", "seed": k // 2} for k, p in enumerate(pairs)
+        ]
+    }
+    assert ds.sim_groups(pairs, meta) == ["s:0", "s:0", "s:1", "s:1"]
+    assert ds.sim_groups(pairs, {}) is None
+    (root / "meta.json").write_text(json.dumps({"class_table_digest": "ffffffffffffffff", "classes": ["a"]}))
+    with pytest.raises(ds.DatasetError, match="class table digest"):
+        ds.sim_dataset_pairs(root)

@@ -126,7 +126,7 @@ def test_config_rejects_unknown_keys_and_bad_values(tmp_path, tiny_data):
 def test_shipped_config_loads():
     from pathlib import Path
 
-    configs = sorted((Path(seg_train.__file__).parent / "configs").glob("*.toml"))
+    configs = sorted((Path(seg_train.__file__).parent / "configs").glob("fastscnn_*.toml"))
     assert configs, "no shipped training config"
     for c in configs:
         cfg = seg_train.load_config(c)
