@@ -24,7 +24,19 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from shared_schema.classes import BUILDING, GRASS, HARD_LAND, OBSTACLE, PAVED, PERSON, SAND, VEGETATION, VEHICLE, VOID, WATER
+from shared_schema.classes import (
+    BUILDING,
+    GRASS,
+    HARD_LAND,
+    OBSTACLE,
+    PAVED,
+    PERSON,
+    SAND,
+    VEGETATION,
+    VEHICLE,
+    VOID,
+    WATER,
+)
 
 from .scenario import CameraConfig, LightingConfig, MountConfig, stream_rng
 from .world import Geometry, Material, SimWorld, make_pose, periodic_noise, rotate
@@ -367,8 +379,12 @@ class Camera:
         jj, ii = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
         if np.any(D):
             pts = np.stack([jj.ravel(), ii.ravel()], axis=1).reshape(-1, 1, 2)
-            xy = cv2.undistortPointsIter(pts, K, D, None, None,
-                                         (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-9)).reshape(-1, 2)
+            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-9)
+            if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x
+                xy = cv2.undistortPointsIter(pts, K, D, None, None, crit)
+            else:  # OpenCV 5: criteria moved into undistortPoints
+                xy = cv2.undistortPoints(pts, K, D, None, None, None, crit)
+            xy = xy.reshape(-1, 2)
         else:
             xy = np.stack([(jj.ravel() - K[0, 2]) / K[0, 0], (ii.ravel() - K[1, 2]) / K[1, 1]], axis=1)
         rays = np.column_stack([xy, np.ones(len(xy))])

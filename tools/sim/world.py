@@ -53,8 +53,8 @@ from .scenario import (
     RampFeature,
     RoadFeature,
     RoughFeature,
-    Scenario,
     ScatterFeature,
+    Scenario,
     TreeFeature,
     WalkerFeature,
     WaterFeature,
@@ -733,6 +733,11 @@ class SimWorld:
         return float(np.nanmin(self.height_at(xy[:, 0], xy[:, 1])))
 
     def _add_object(self, f: Any, rng: np.random.Generator) -> None:
+        cx, cy = getattr(f, "position_m", None) or f.center_m
+        xmin, xmax, ymin, ymax = self.bounds
+        if not (xmin <= cx <= xmax and ymin <= cy <= ymax):
+            logger.debug("%s at (%.1f, %.1f) lies outside the world; skipped", f.type, cx, cy)
+            return
         oid = len(self.objects)
         parts: list[_Part] = []
         if isinstance(f, TreeFeature):
