@@ -630,6 +630,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ds.DatasetError) as e:
         logger.error("%s", e)
         return 2
+    except FloatingPointError as e:
+        logger.error("training diverged: %s", e)
+        return 3
     m = card.get("metrics") or {}
     logger.info(
         "model %s: mIoU %s, %d iterations, %.0f s",
