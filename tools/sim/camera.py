@@ -350,8 +350,8 @@ class Camera:
 
     def __init__(
         self,
-        width: int = 640,
-        height: int = 384,
+        width: int = 424,
+        height: int = 240,
         K: np.ndarray | None = None,
         D: np.ndarray | None = None,
         T_body_camera: np.ndarray | None = None,

@@ -101,8 +101,11 @@ class CameraConfig(_Model):
     axis = body -z, image top = body forward); pitch -20 deg tilts the view 20 deg forward.
     """
 
-    width: int = Field(640, ge=8, le=8192)
-    height: int = Field(384, ge=8, le=8192)
+    # 424x240 is a native D435i colour mode with its 69 x 42 deg field of view; it renders in
+    # ~40 ms of CPU on the 2-core dev machine, so 10 Hz leaves room for the LiDAR and services
+    # (640x384 takes ~110 ms of CPU: over one core at 10 Hz). Dataset mode can ask for more.
+    width: int = Field(424, ge=8, le=8192)
+    height: int = Field(240, ge=8, le=8192)
     hfov_deg: float = Field(69.0, gt=1.0, lt=179.0)
     fx: float | None = Field(None, gt=0.0)
     fy: float | None = Field(None, gt=0.0)

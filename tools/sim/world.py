@@ -962,7 +962,8 @@ class SimWorld:
         """
         d = np.asarray(dirs, dtype=np.float32).reshape(-1, 3)
         o = np.asarray(origins, dtype=np.float32)
-        o = np.broadcast_to(o, d.shape) if o.shape == (3,) else o.reshape(-1, 3)
+        shared_origin = o.shape == (3,)
+        o = np.broadcast_to(o, d.shape) if shared_origin else o.reshape(-1, 3)
         if o.shape != d.shape:
             raise WorldError(f"origins {o.shape} and dirs {d.shape} differ")
         n_rays = len(d)
@@ -1007,7 +1008,7 @@ class SimWorld:
             instance[obj] = self._obj_instance[p]
             normal[obj] = self._interp_normal(self._obj_tris, self._obj_normals, p, out["primitive_uvs"].numpy()[obj])
         for w in self.walkers:
-            cand, tw, nw = self._cast_walker(w, o, d, t_ns, t_m)
+            cand, tw, nw = self._cast_walker(w, o, d, t_ns, t_m, shared_origin and not any_bad)
             if len(cand):
                 t_m[cand] = tw
                 geometry[cand] = Geometry.WALKER
@@ -1033,8 +1034,8 @@ class SimWorld:
         n = (1 - u - v) * vn[tv[:, 0]] + u * vn[tv[:, 1]] + v * vn[tv[:, 2]]
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
-    def _cast_walker(self, w: Walker, o: np.ndarray, d: np.ndarray, t_ns: Any,
-                     t_scene: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _cast_walker(self, w: Walker, o: np.ndarray, d: np.ndarray, t_ns: Any, t_scene: np.ndarray,
+                     shared_origin: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Rays vs the walker's upright box at each ray's time.
 
         Returns (indices of rays whose first hit is the walker, their t (M,), normals (M,3)).
@@ -1049,7 +1050,7 @@ class SimWorld:
         half = np.array([w.depth_m / 2, w.width_m / 2, w.height_m / 2])
         rad = float(np.linalg.norm(half)) + 0.05
         c = np.column_stack([xy, z0 + w.height_m / 2]) if per_ray else np.array([xy[0], xy[1], z0 + w.height_m / 2])
-        if not per_ray and o.strides[0] == 0 or (not per_ray and np.all(o[0] == o[-1]) and np.all(o == o[0])):
+        if shared_origin and not per_ray:
             # one shared origin (a camera): a cone test on the directions only
             v0 = (c - o[0]).astype(np.float64)
             dist = float(np.linalg.norm(v0))
