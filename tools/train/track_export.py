@@ -230,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--version", default=None, help="model version string (default from the checkpoint)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("onnx_ir").setLevel(logging.WARNING)
     try:
         paths = export_checkpoint(args.checkpoint, args.out_dir, opset=args.opset, model_version=args.version)
     except (FileNotFoundError, ValueError) as e:

@@ -374,7 +374,7 @@ def train(
                 torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
             opt.step()
             it, pos = it + 1, pos + 1
-            history.append({k: round(float(out[k]), 5) for k in ("loss", "cls", "box", "mask")})
+            history.append({k: round(float(out[k].detach()), 5) for k in ("loss", "cls", "box", "mask")})
             bar.update(1)
             bar.set_postfix(
                 loss=f"{lv:.3f}", cls=f"{float(out['cls']):.3f}", mask=f"{float(out['mask']):.3f}"
