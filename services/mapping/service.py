@@ -1,0 +1,314 @@
+"""The mapping service (compute host): LiDAR-inertial odometry, semantic map, landing sites.
+
+Per sweep:
+1. feed the IMU samples (and, optionally, the autopilot's estimate as a prior) to the LIO core;
+2. register the sweep -> publish `mapping/odometry`;
+3. label the deskewed points with the mask nearest in time (camera pose interpolated to the
+   mask's capture time) and add them to the semantic voxel map;
+and, on a worker thread so a search never stalls odometry:
+4. at `sites.rate_hz`, search the semantic map for landing sites -> `mapping/landing_sites`;
+5. at `snapshot.rate_hz`, publish a downsampled semantic map -> `mapping/map`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from services.runtime import Bus, Fifo, Service, ServiceConfig, StrictModel
+from services.runtime.calibration import Calibration, load_calibration
+from shared_schema import messages as msg
+from shared_schema.keys import (FLIGHT_TELEMETRY, IMU, LIDAR_POINTS, MAPPING_MAP, MAPPING_ODOMETRY, MAPPING_SITES,
+                                VISION_MASK)
+
+from .fusion import SemanticVoxelMap, label_points
+from .lio.pipeline import LioConfig, LioPipeline
+from .sites import SiteSearchConfig, SiteSearchResult, search_sites
+
+log = logging.getLogger(__name__)
+
+AXES = ("x", "y", "z", "roll", "pitch", "yaw")
+_LIO_AXIS_NAMES = {"x": "x", "y": "y", "z": "z", "rot_x": "roll", "rot_y": "pitch", "rot_z": "yaw"}
+
+
+class LioSettings(StrictModel):
+    """The LIO core's knobs that a user tunes; everything else keeps the core's defaults."""
+
+    voxel_m: float = Field(1.0, gt=0)
+    map_radius_m: float = Field(80.0, gt=0)
+    max_features: int = Field(2000, ge=50)
+    max_range_m: float = Field(100.0, gt=0)
+    min_range_m: float = Field(0.5, ge=0)
+    use_autopilot_prior: bool = False
+    prior_position_std_m: float = Field(1.0, gt=0)
+    prior_attitude_std_deg: float = Field(2.0, gt=0)
+
+
+class FusionSettings(StrictModel):
+    voxel_size_m: float = Field(0.15, gt=0)
+    max_voxels: int = Field(1_500_000, ge=1000)
+    max_mask_age_ms: float = Field(150.0, gt=0)  # a sweep with no mask this close in time stays unlabelled
+    max_range_m: float = Field(40.0, gt=0)  # only points this near the vehicle are labelled
+
+
+class SitesSettings(StrictModel):
+    rate_hz: float = Field(2.0, gt=0, le=20)
+    search_radius_m: float = Field(30.0, gt=0)  # search the map within this distance of the vehicle
+    search: dict[str, Any] = Field(default_factory=dict)  # SiteSearchConfig fields
+
+    @model_validator(mode="after")
+    def _check_search(self) -> SitesSettings:
+        SiteSearchConfig.from_dict(dict(self.search))  # unknown or bad keys stop start-up
+        return self
+
+
+class SnapshotSettings(StrictModel):
+    rate_hz: float = Field(1.0, gt=0, le=5)
+    max_points: int = Field(30_000, ge=100)
+
+
+class MappingConfig(ServiceConfig):
+    calibration: str | None = None  # TOML (deploy/calibration); None: identity extrinsics
+    lio: LioSettings = Field(default_factory=LioSettings)
+    fusion: FusionSettings = Field(default_factory=FusionSettings)
+    sites: SitesSettings = Field(default_factory=SitesSettings)
+    snapshot: SnapshotSettings = Field(default_factory=SnapshotSettings)
+
+
+def _quat_to_R(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+class PoseHistory:
+    """Recent body poses; `at(t)` interpolates (translation linear, rotation nearest of the two
+    bracketing poses by time) and refuses times outside the history by more than `slack_ns`."""
+
+    def __init__(self, maxlen: int = 50) -> None:
+        self._t: deque[int] = deque(maxlen=maxlen)
+        self._T: deque[np.ndarray] = deque(maxlen=maxlen)
+
+    def add(self, stamp_ns: int, T_map_body: np.ndarray) -> None:
+        if self._t and stamp_ns <= self._t[-1]:
+            return
+        self._t.append(int(stamp_ns))
+        self._T.append(np.asarray(T_map_body, float))
+
+    def at(self, t_ns: int, slack_ns: int = 150_000_000) -> np.ndarray | None:
+        if not self._t:
+            return None
+        ts = np.fromiter(self._t, np.int64)
+        if t_ns < ts[0] - slack_ns or t_ns > ts[-1] + slack_ns:
+            return None
+        i = int(np.searchsorted(ts, t_ns))
+        if i <= 0:
+            return self._T[0]
+        if i >= len(ts):
+            return self._T[-1]
+        a, b = self._T[i - 1], self._T[i]
+        f = (t_ns - ts[i - 1]) / max(1, ts[i] - ts[i - 1])
+        out = (a if f < 0.5 else b).copy()
+        out[:3, 3] = (1 - f) * a[:3, 3] + f * b[:3, 3]
+        return out
+
+    def clear(self) -> None:
+        self._t.clear()
+        self._T.clear()
+
+
+def site_message(s) -> msg.LandingSite:
+    return msg.LandingSite(position_m=np.asarray(s.position_m, float), class_id=int(s.class_index),
+                           score=float(s.score), sigma_z_m=float(s.sigma_z_m), slope_rad=float(s.alpha_rad),
+                           torque_nm=float(s.torque_nm), yaw_rad=float(s.yaw_rad), n_points=int(s.n_points),
+                           edge_distance_m=float(s.edge_distance_m))
+
+
+def sites_message(res: SiteSearchResult, stamp_ns: int, map_stamp_ns: int) -> msg.LandingSites:
+    return msg.LandingSites(stamp_ns=stamp_ns, map_stamp_ns=map_stamp_ns, sites=[site_message(s) for s in res.sites],
+                            rejected={k: int(v) for k, v in res.rejected.items()},
+                            no_site_reason=res.no_site, n_map_points=int(res.n_points))
+
+
+class MappingService(Service):
+    name = "mapping"
+    config_class = MappingConfig
+    step_timeout_s = 0.05
+
+    def setup(self, bus: Bus) -> None:
+        cfg: MappingConfig = self.config
+        self.calib = load_calibration(cfg.calibration) if cfg.calibration else Calibration()
+        self.T_body_camera = self.calib.matrix("T_body_camera")
+        self.site_config = SiteSearchConfig.from_dict(dict(cfg.sites.search))
+        self.lio = LioPipeline(self._lio_config())
+        self.semantic = SemanticVoxelMap(cfg.fusion.voxel_size_m, max_voxels=cfg.fusion.max_voxels)
+        self.poses = PoseHistory()
+        self.masks: deque[msg.LabelMask] = deque(maxlen=20)
+        self.sweeps: Fifo[msg.PointCloud] = Fifo(maxlen=3)
+        self.imu: Fifo[msg.ImuBatch] = Fifo(maxlen=2000)
+        self.mask_q: Fifo[msg.LabelMask] = Fifo(maxlen=20)
+        self.telemetry: Fifo[msg.Telemetry] = Fifo(maxlen=100)
+        self.commands: Fifo[msg.OperatorCommand] = Fifo(maxlen=20)
+        bus.subscribe(LIDAR_POINTS, self.sweeps.put)
+        bus.subscribe(IMU, self.imu.put)
+        bus.subscribe(VISION_MASK, self.mask_q.put)
+        bus.subscribe(FLIGHT_TELEMETRY, self.telemetry.put)
+        bus.subscribe_raw(self.keys.gcs_command("**"), msg.OperatorCommand, self.commands.put, name="gcs/command")
+        self.pub_odo = bus.publisher(MAPPING_ODOMETRY)
+        self.pub_sites = bus.publisher(MAPPING_SITES)
+        self.pub_map = bus.publisher(MAPPING_MAP)
+        self._lio_counts: dict[str, int] = {}
+        self._last_odo: msg.Odometry | None = None
+        self._map_stamp_ns = 0
+        self._worker_busy = threading.Event()
+        self._next_sites = self._next_snapshot = 0.0
+        self.last_sites: msg.LandingSites | None = None
+        self._reported_sweep_drops = 0
+
+    def _lio_config(self) -> LioConfig:
+        s = self.config.lio
+        return LioConfig(T_body_lidar=self.calib.matrix("T_body_lidar"), T_body_imu=self.calib.matrix("T_body_imu"),
+                         time_offset_lidar_to_imu_ns=self.calib.time_offset_lidar_to_imu_ns, voxel_m=s.voxel_m,
+                         map_radius_m=s.map_radius_m, max_features=s.max_features, max_range_m=s.max_range_m,
+                         min_range_m=s.min_range_m)
+
+    # ---- inputs -----------------------------------------------------------------------------
+    def _feed_inputs(self) -> None:
+        for batch in self.imu.drain():
+            for t, g, a in zip(batch.stamp_ns.tolist(), batch.gyro_radps, batch.accel_mps2):
+                self.lio.add_imu(int(t), g, a)
+        for m in self.mask_q.drain():
+            self.masks.append(m)
+        tel = self.telemetry.drain()
+        if self.config.lio.use_autopilot_prior and tel:
+            s = self.config.lio
+            cov = np.diag([s.prior_position_std_m ** 2] * 3 + [np.radians(s.prior_attitude_std_deg) ** 2] * 3)
+            for t in tel:
+                self.lio.add_prior(t.stamp_ns, t.position_m, t.quat_xyzw, cov)
+        for c in self.commands.drain():
+            if c.command == "reset_map":
+                log.info("map reset by %s (request %d)", c.operator, c.request_id)
+                self.reset_map()
+
+    def reset_map(self) -> None:
+        self.lio.reset(keep_state=True)
+        self.semantic = SemanticVoxelMap(self.config.fusion.voxel_size_m, max_voxels=self.config.fusion.max_voxels)
+        self.stats.count("map_resets")
+
+    def _sync_lio_counters(self) -> None:
+        # the core counts its drops by reason; mirror new ones into health
+        for k, v in self.lio.stats.items():
+            if k in ("sweeps", "resets", "registered", "imu_samples"):
+                continue
+            d = v - self._lio_counts.get(k, 0)
+            if d > 0:
+                self.stats.drop(f"lio:{k}", n=d)
+            self._lio_counts[k] = v
+
+    # ---- main loop --------------------------------------------------------------------------
+    def step(self, timeout_s: float) -> None:
+        sweep = self.sweeps.take(timeout_s)
+        self._feed_inputs()
+        if self.sweeps.dropped > self._reported_sweep_drops:
+            self.stats.drop("stale_sweep", n=self.sweeps.dropped - self._reported_sweep_drops)
+            self._reported_sweep_drops = self.sweeps.dropped
+        if sweep is not None:
+            self._process(sweep)
+        self._periodic()
+
+    def _process(self, sweep: msg.PointCloud) -> None:
+        res = self.lio.register_sweep(sweep.stamp_ns, sweep.xyz, sweep.t_offset_ns, sweep.ring)
+        self._sync_lio_counters()
+        if res is None:
+            return
+        self.stats.count("sweeps_registered")
+        self.poses.add(res.stamp_ns, res.T_map_body)
+        odo = msg.Odometry(stamp_ns=int(res.stamp_ns), frame_id="map", child_frame_id="body",
+                           position_m=res.position_m, quat_xyzw=res.quat_xyzw,
+                           velocity_mps=np.asarray(res.velocity_map_m_s, float),
+                           angular_velocity_radps=np.asarray(res.angular_velocity_body_rad_s, float),
+                           covariance=np.asarray(res.covariance, float), degenerate=bool(res.degenerate),
+                           degenerate_axes=[_LIO_AXIS_NAMES.get(a, a) for a in res.degenerate_axes],
+                           n_features=int(res.n_features))
+        self.pub_odo.put(odo)
+        self._last_odo = odo
+        self._fuse(res.points_map, res.T_map_body, int(res.stamp_ns))
+
+    def _fuse(self, points_map: np.ndarray, T_map_body: np.ndarray, stamp_ns: int) -> None:
+        f = self.config.fusion
+        labels = np.full(points_map.shape[0], -1, np.int16)
+        mask = min(self.masks, key=lambda m: abs(m.stamp_ns - stamp_ns), default=None)
+        near = np.linalg.norm(points_map - T_map_body[:3, 3], axis=1) <= f.max_range_m
+        if mask is not None and abs(mask.stamp_ns - stamp_ns) <= f.max_mask_age_ms * 1e6:
+            T_mb = self.poses.at(mask.stamp_ns)
+            T_map_camera = (T_map_body if T_mb is None else T_mb) @ self.T_body_camera
+            try:
+                img = mask.labels()
+            except msg.SchemaError as e:
+                self.stats.drop("corrupt_mask", str(e))
+                img = None
+            if img is not None:
+                labels[near] = label_points(points_map[near], np.linalg.inv(T_map_camera), mask.info.K,
+                                            mask.info.dist, img)
+                self.stats.count("sweeps_labelled")
+        else:
+            self.stats.count("sweeps_unlabelled")
+        self.semantic.integrate(points_map[near], labels[near], centre_xyz=T_map_body[:3, 3])
+        self._map_stamp_ns = stamp_ns
+
+    def _periodic(self) -> None:
+        now = time.monotonic()
+        if self._worker_busy.is_set() or len(self.semantic) == 0 or self._last_odo is None:
+            return
+        do_sites = now >= self._next_sites
+        do_snap = now >= self._next_snapshot
+        if not (do_sites or do_snap):
+            return
+        pts = self.semantic.points().astype(np.float64)
+        lab = self.semantic.best_label()
+        conf = self.semantic.confidence()
+        centre = self._last_odo.position_m
+        if do_sites:
+            self._next_sites = now + 1.0 / self.config.sites.rate_hz
+        if do_snap:
+            self._next_snapshot = now + 1.0 / self.config.snapshot.rate_hz
+        self._worker_busy.set()
+        threading.Thread(target=self._work, args=(pts, lab, conf, centre, self._map_stamp_ns, do_sites, do_snap),
+                         name="sites", daemon=True).start()
+
+    def _work(self, pts, lab, conf, centre, map_stamp_ns, do_sites, do_snap) -> None:
+        try:
+            if do_sites:
+                near = np.linalg.norm(pts[:, :2] - centre[:2], axis=1) <= self.config.sites.search_radius_m
+                t0 = time.perf_counter()
+                res = search_sites(pts[near], lab[near], conf[near], self.site_config)
+                self.stats.count("site_searches")
+                self.stats.count("site_search_ms_total", int((time.perf_counter() - t0) * 1000))
+                self.last_sites = sites_message(res, time.time_ns(), map_stamp_ns)
+                self.pub_sites.put(self.last_sites)
+            if do_snap:
+                self.pub_map.put(self._snapshot(pts, lab, conf, map_stamp_ns))
+        except Exception as e:  # a failed search is reported; the map is kept
+            self.stats.drop("site_search_error", repr(e))
+            log.exception("site search failed")
+        finally:
+            self._worker_busy.clear()
+
+    def _snapshot(self, pts, lab, conf, stamp_ns) -> msg.MapSnapshot:
+        n = pts.shape[0]
+        keep = np.arange(n) if n <= self.config.snapshot.max_points else np.linspace(
+            0, n - 1, self.config.snapshot.max_points).astype(np.int64)
+        labels = np.where(lab[keep] < 0, 0, lab[keep]).astype(np.uint8)
+        return msg.MapSnapshot(stamp_ns=stamp_ns, voxel_size_m=self.config.fusion.voxel_size_m,
+                               points=pts[keep].astype(np.float32), labels=labels,
+                               confidence=np.nan_to_num(conf[keep]).astype(np.float32))
+
+    def health_state(self) -> str:
+        return "degraded" if self._last_odo is not None and self._last_odo.degenerate else "ok"

@@ -1,0 +1,80 @@
+"""The real-time simulator as a process: sensors on the bus, consistent stamps, truth on sim/**."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from services.runtime import Bus, LivelinessWatcher, open_session
+from shared_schema import Keys
+from shared_schema.keys import CAMERA_IMAGE, IMU, LIDAR_POINTS, SIM_TRUTH
+from tools.sim.runner import TruthBuffer
+from conftest import free_port
+
+
+def test_truth_buffer_interpolates_position_and_attitude():
+    from types import SimpleNamespace
+
+    buf = TruthBuffer(seconds=1.0, rate_hz=100.0)
+    for i in range(300):  # wraps around the ring
+        t = i * 0.01
+        yaw = 0.5 * t
+        buf.add(SimpleNamespace(time_s=t, position_map_m=np.array([t, 2 * t, 0.0]), velocity_map_m_s=np.array([1, 2, 0.0]),
+                                accel_map_m_s2=np.zeros(3), quat_map_body_xyzw=np.array([0, 0, np.sin(yaw / 2), np.cos(yaw / 2)]),
+                                omega_body_rad_s=np.array([0, 0, 0.5])))
+    p, q, v, a, w = buf.sample(np.array([2.505, 2.9]))
+    assert np.allclose(p[0], [2.505, 5.01, 0], atol=1e-9), p[0]
+    yaw = 2 * np.arctan2(q[:, 2], q[:, 3])
+    assert np.allclose(yaw, [0.5 * 2.505, 0.5 * 2.9], atol=1e-4), yaw
+
+
+def test_sim_process_publishes_sensors_in_real_time(tmp_path, client_settings, router_endpoint, subprocess_env):
+    keys = Keys("simt")
+    got = {"cam": [], "lidar": [], "imu": [], "truth": []}
+    with open_session(client_settings) as s:
+        bus = Bus(s, keys)
+        bus.subscribe(CAMERA_IMAGE, lambda m: got["cam"].append((time.time_ns(), m)))
+        bus.subscribe(LIDAR_POINTS, lambda m: got["lidar"].append((time.time_ns(), m.stamp_ns, m.xyz.shape[0],
+                                                                     int(m.t_offset_ns.max()), int(m.ring.max()))))
+        bus.subscribe(IMU, lambda m: got["imu"].append(m))
+        bus.subscribe(SIM_TRUTH, lambda m: got["truth"].append(m))
+        watcher = LivelinessWatcher(s, keys)
+        proc = subprocess.Popen([sys.executable, "-m", "services.runtime.cli", "sim", "--scenario", "default", "--seed", "3",
+                                 "--vehicle-id", "simt", "--connect", router_endpoint, "--mavlink-port", str(free_port())],
+                                env=subprocess_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            assert watcher.wait_for("sim", True, timeout_s=60), "sim never came up"
+            for v in got.values():
+                v.clear()
+            t0 = time.monotonic()
+            time.sleep(6.0)
+            dt = time.monotonic() - t0
+        finally:
+            proc.send_signal(signal.SIGINT)
+            out, _ = proc.communicate(timeout=15)
+        watcher.close()
+    assert proc.returncode == 0, out[-3000:]
+    # IMU: every sample, in order, at 200 Hz
+    st = np.concatenate([m.stamp_ns for m in got["imu"]])
+    assert np.all(np.diff(st) > 0), "IMU stamps not strictly increasing"
+    rate = (len(st) - 1) / ((st[-1] - st[0]) / 1e9)
+    assert abs(rate - 200) < 2, f"IMU at {rate:.1f} Hz"
+    acc = np.concatenate([m.accel_mps2 for m in got["imu"]])
+    assert abs(np.median(acc[:, 2]) - 9.81) < 0.1, "IMU at rest on the ground does not read gravity"
+    # camera and LiDAR: at least half the nominal 10 Hz on this shared 2-core machine (rates are benchmarked)
+    assert len(got["cam"]) >= 0.5 * 10 * dt, f"{len(got['cam'])} frames in {dt:.1f} s"
+    assert len(got["lidar"]) >= 0.5 * 10 * dt, f"{len(got['lidar'])} sweeps in {dt:.1f} s"
+    # a sweep covers ~100 ms, uses all 32 rings, and its stamp is the sweep start on the IMU clock
+    _, stamp, n, tmax, rmax = got["lidar"][-1]
+    assert n > 10_000 and rmax == 31, (n, rmax)
+    assert 90e6 <= tmax <= 100e6, f"last point {tmax / 1e6:.1f} ms after the sweep start"
+    assert st[0] - 2e9 < stamp < st[-1] + 1e9, "LiDAR and IMU stamps are not on one clock"
+    frame = got["cam"][-1][1]
+    assert frame.data.shape == (frame.info.height, frame.info.width, 3) and frame.data.std() > 5
+    # truth: the vehicle sits still on the ground
+    z = np.array([m.position_m[2] for m in got["truth"]])
+    assert len(z) > 100 and np.ptp(z) < 0.01, f"vehicle moved on the ground: {np.ptp(z)}"

@@ -1,0 +1,396 @@
+"""The real-time simulator: world + sensors + vehicle, on Zenoh and MAVLink.
+
+    lars sim --scenario default --seed 1 [--connect tcp/127.0.0.1:7447] [--mavlink-port 14540]
+
+One process, as a service (`alive/sim`, `health/sim`). Its main thread runs the vehicle's
+physics and MAVLink I/O in real time and samples the IMU from the true motion; two render
+threads ray-cast the camera and the LiDAR (Open3D releases the GIL, so they use the second
+core) and publish when done. Everything onboard sees only `sensors/**` and MAVLink; the truth
+goes to `sim/**`.
+
+Each step of the main loop:
+1. advance the physics to now (the MAVLink server ticks it at 250 Hz and streams telemetry);
+2. IMU samples due since the last step, from the recorded true motion -> `sensors/imu`;
+3. a camera frame due -> render job (pose at its capture time);
+4. a LiDAR sweep whose period has ended -> render job (pose at every column's firing time);
+5. truth at 50 Hz and each touchdown with its safety verdict -> `sim/**`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field
+
+from services.runtime import Latest, Service, ServiceConfig, ZenohSettings, setup_logging
+from services.runtime.calibration import Calibration
+from services.runtime.config import ConfigError, dump_toml, parse_config
+from shared_schema import messages as msg
+from shared_schema.keys import CAMERA_IMAGE, IMU, LIDAR_POINTS, SIM_TOUCHDOWN, SIM_TRUTH
+
+from .camera import Camera
+from .imu import Imu
+from .lidar import Lidar
+from .mavlink_vehicle import ServerConfig, SimVehicleServer
+from .scenario import Scenario, ScenarioError, load_scenario
+from .vehicle import GnssNoise, MultirotorSim, WindModel, quat_to_rotmat
+from .world import SimWorld
+
+log = logging.getLogger(__name__)
+
+
+class VehicleSettings(ServiceConfig.__base__):  # StrictModel
+    wind_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_std_mps: float = Field(0.0, ge=0.0)
+    gust_tau_s: float = Field(2.0, gt=0.0)
+    gnss: str = Field("default", pattern="^(default|perfect)$")
+
+
+class SimConfig(ServiceConfig):
+    scenario: str = "default"
+    seed: int | None = None  # None: the scenario file's seed
+    mavlink_host: str = "127.0.0.1"
+    mavlink_port: int = Field(14540, ge=1, le=65535)
+    truth_rate_hz: float = Field(50.0, gt=0, le=250)
+    imu_batch_hz: float = Field(50.0, gt=0, le=1000)
+    vehicle: VehicleSettings = Field(default_factory=VehicleSettings)
+    camera_jpeg: bool = False  # raw rgb8 by default (loopback); jpeg for a slow link
+
+
+class TruthBuffer:
+    """The recent true motion at physics rate; interpolated at sensor sample times."""
+
+    def __init__(self, seconds: float = 3.0, rate_hz: float = 250.0) -> None:
+        self.n = int(seconds * rate_hz) + 8
+        self.t = np.full(self.n, np.nan)
+        self.p = np.zeros((self.n, 3))
+        self.v = np.zeros((self.n, 3))
+        self.a = np.zeros((self.n, 3))
+        self.q = np.zeros((self.n, 4))
+        self.w = np.zeros((self.n, 3))
+        self.i = 0
+        self.count = 0
+        self.lock = threading.Lock()
+
+    def add(self, tr) -> None:
+        with self.lock:
+            k = self.i % self.n
+            self.t[k] = tr.time_s
+            self.p[k] = tr.position_map_m
+            self.v[k] = tr.velocity_map_m_s
+            self.a[k] = tr.accel_map_m_s2
+            self.q[k] = tr.quat_map_body_xyzw
+            self.w[k] = tr.omega_body_rad_s
+            self.i += 1
+            self.count = min(self.count + 1, self.n)
+
+    def _ordered(self):
+        with self.lock:
+            if self.count < self.n:
+                sl = slice(0, self.count)
+                return self.t[sl].copy(), self.p[sl].copy(), self.v[sl].copy(), self.a[sl].copy(), \
+                    self.q[sl].copy(), self.w[sl].copy()
+            k = self.i % self.n
+            idx = np.r_[k:self.n, 0:k]
+            return self.t[idx], self.p[idx], self.v[idx], self.a[idx], self.q[idx], self.w[idx]
+
+    @property
+    def latest_s(self) -> float:
+        with self.lock:
+            return float(self.t[(self.i - 1) % self.n]) if self.count else float("nan")
+
+    def sample(self, ts: np.ndarray):
+        """(p, q, v, a, w) at times ts (seconds), linearly interpolated (quaternions nlerp)."""
+        t, p, v, a, q, w = self._ordered()
+        ts = np.clip(np.asarray(ts, float), t[0], t[-1])
+        j = np.clip(np.searchsorted(t, ts), 1, len(t) - 1)
+        t0, t1 = t[j - 1], t[j]
+        f = np.where(t1 > t0, (ts - t0) / np.maximum(t1 - t0, 1e-12), 0.0)[:, None]
+
+        def lerp(x):
+            return x[j - 1] * (1 - f) + x[j] * f
+
+        q0, q1 = q[j - 1], q[j]
+        q1 = np.where((np.sum(q0 * q1, axis=1) < 0)[:, None], -q1, q1)
+        qi = q0 * (1 - f) + q1 * f
+        qi /= np.linalg.norm(qi, axis=1, keepdims=True)
+        return lerp(p), qi, lerp(v), lerp(a), lerp(w)
+
+
+def poses_map_body(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(N,4,4) T_map_body from positions (N,3) and quaternions xyzw (N,4)."""
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    T = np.zeros((len(p), 4, 4))
+    T[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    T[:, 0, 1] = 2 * (x * y - z * w)
+    T[:, 0, 2] = 2 * (x * z + y * w)
+    T[:, 1, 0] = 2 * (x * y + z * w)
+    T[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    T[:, 1, 2] = 2 * (y * z - x * w)
+    T[:, 2, 0] = 2 * (x * z - y * w)
+    T[:, 2, 1] = 2 * (y * z + x * w)
+    T[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    T[:, :3, 3] = p
+    T[:, 3, 3] = 1.0
+    return T
+
+
+@dataclass
+class _Job:
+    stamp_ns: int  # bus stamp
+    sim_t_s: float
+    poses: np.ndarray  # (4,4) camera or (C,4,4) lidar columns, map frame
+
+
+def calibration_for(scn: Scenario) -> Calibration:
+    """The extrinsics the simulated vehicle really has: what mapping must be configured with."""
+    from .camera import mount_to_T_body_camera
+    from .lidar import mount_to_T_body_lidar
+
+    return Calibration(T_body_camera=mount_to_T_body_camera(scn.camera.mount).tolist(),
+                       T_body_lidar=mount_to_T_body_lidar(scn.lidar.mount).tolist(),
+                       T_body_imu=np.eye(4).tolist(), time_offset_lidar_to_imu_ns=0,
+                       source=f"simulator scenario {scn.name or 'unnamed'}")
+
+
+class SimService(Service):
+    name = "sim"
+    config_class = SimConfig
+    step_timeout_s = 0.002
+
+    def setup(self, bus) -> None:
+        cfg: SimConfig = self.config
+        t0 = time.perf_counter()
+        try:
+            self.scenario = load_scenario(cfg.scenario, seed=cfg.seed).resolved()
+        except ScenarioError:
+            raise
+        scn = self.scenario
+        self.world = SimWorld.from_scenario(scn)
+        log.info("world %s built in %.1f s", scn.name, time.perf_counter() - t0)
+        seed = scn.seed
+        self.camera = Camera.from_config(scn.camera, seed=seed)
+        self.lidar = Lidar.from_config(scn.lidar, seed=seed)
+        self.imu = Imu.from_config(scn.imu, seed=seed)
+        self.T_body_camera = self.camera.T_body_camera
+        self.T_body_lidar = calibration_for(scn).matrix("T_body_lidar")
+        vs = cfg.vehicle
+        wind = WindModel(np.asarray(vs.wind_mps, float), vs.gust_std_mps, vs.gust_tau_s, seed=seed + 11)
+        world = self.world
+
+        def ground(x, y):
+            z, _ = world.surface_at(x, y)
+            z = float(np.asarray(z).reshape(-1)[0])
+            return z if np.isfinite(z) else float(world.height_at(x, y))
+
+        self.sim = MultirotorSim(ground, gnss=GnssNoise.perfect() if vs.gnss == "perfect" else None, wind=wind,
+                                 seed=seed + 7, initial_xy_map_m=(scn.start.x_m, scn.start.y_m),
+                                 initial_yaw_rad=np.radians(scn.start.yaw_deg))
+        self.truthbuf = TruthBuffer()
+        self.server = SimVehicleServer(self.sim, ServerConfig(target_host=cfg.mavlink_host, target_port=cfg.mavlink_port),
+                                       step_callback=self.truthbuf.add)
+        self.server.open()
+        self.truthbuf.add(self.sim.truth())
+        self.pub_cam = bus.publisher(CAMERA_IMAGE)
+        self.pub_lidar = bus.publisher(LIDAR_POINTS)
+        self.pub_imu = bus.publisher(IMU)
+        self.pub_truth = bus.publisher(SIM_TRUTH)
+        self.pub_touch = bus.publisher(SIM_TOUCHDOWN)
+        self.epoch_ns = time.time_ns()
+        self.t_start = time.monotonic()
+        self.next_imu_s = 0.0
+        self.imu_period = 1.0 / scn.imu.rate_hz
+        self.next_imu_pub = 0.0
+        self.imu_pending: list = []
+        self.next_cam_s = 0.2
+        self.next_sweep_s = 0.2
+        self.next_truth_s = 0.0
+        self.seen_touchdowns = 0
+        self.cam_jobs: Latest[_Job] = Latest()
+        self.lidar_jobs: Latest[_Job] = Latest()
+        self.render_ms = {"camera": [], "lidar": []}
+        self.seq = {"camera": 0, "lidar": 0}
+        self._threads = [threading.Thread(target=self._render_loop, args=(k,), name=f"render-{k}", daemon=True)
+                         for k in ("camera", "lidar")]
+        for th in self._threads:
+            th.start()
+
+    def sim_time_s(self) -> float:
+        return time.monotonic() - self.t_start
+
+    def stamp(self, sim_t_s: float) -> int:
+        return self.epoch_ns + int(round(sim_t_s * 1e9))
+
+    # ---- main loop ----------------------------------------------------------------------------
+    def step(self, timeout_s: float) -> None:
+        now = self.sim_time_s()
+        self.server.tick(now)
+        t_phys = self.truthbuf.latest_s
+        self._imu(t_phys)
+        if t_phys >= self.next_cam_s:
+            self._camera_job(self.next_cam_s)
+            self.next_cam_s += 1.0 / self.scenario.camera.rate_hz
+        period = 1.0 / self.scenario.lidar.rate_hz
+        if t_phys >= self.next_sweep_s + period:
+            self._lidar_job(self.next_sweep_s)
+            self.next_sweep_s += period
+        if t_phys >= self.next_truth_s:
+            self._truth()
+            self.next_truth_s += 1.0 / self.config.truth_rate_hz
+        self._touchdowns()
+        self.stop_event.wait(timeout_s)
+
+    def _imu(self, t_phys: float) -> None:
+        if t_phys < self.next_imu_s:
+            return
+        ts = np.arange(self.next_imu_s, t_phys + 1e-12, self.imu_period)
+        self.next_imu_s = ts[-1] + self.imu_period
+        p, q, v, a, w = self.truthbuf.sample(ts)
+        R = poses_map_body(p, q)[:, :3, :3]
+        stamps = np.array([self.stamp(t) for t in ts], np.int64)
+        s = self.imu.sample(stamps, R, w, a)
+        self.imu_pending.append(s)
+        if t_phys >= self.next_imu_pub:
+            self.next_imu_pub = t_phys + 1.0 / self.config.imu_batch_hz
+            st = np.concatenate([x.stamp_ns for x in self.imu_pending])
+            g = np.concatenate([x.gyro_radps for x in self.imu_pending])
+            acc = np.concatenate([x.accel_mps2 for x in self.imu_pending])
+            self.imu_pending = []
+            self.pub_imu.put(msg.ImuBatch(frame_id=self.scenario.imu.frame_id, stamp_ns=st, gyro_radps=g, accel_mps2=acc))
+
+    def _camera_job(self, t_s: float) -> None:
+        p, q, *_ = self.truthbuf.sample(np.array([t_s]))
+        T = poses_map_body(p, q)[0] @ self.T_body_camera
+        self.cam_jobs.put(_Job(self.stamp(t_s), t_s, T))
+
+    def _lidar_job(self, t0_s: float) -> None:
+        stamp0 = self.stamp(t0_s)
+        col_ns = self.lidar.column_times_ns(stamp0)
+        ts = t0_s + (np.asarray(col_ns, np.int64) - stamp0) / 1e9
+        p, q, *_ = self.truthbuf.sample(ts)
+        T = poses_map_body(p, q) @ self.T_body_lidar
+        self.lidar_jobs.put(_Job(stamp0, t0_s, T))
+
+    def _render_loop(self, kind: str) -> None:
+        jobs = self.cam_jobs if kind == "camera" else self.lidar_jobs
+        while not self.stop_event.is_set():
+            job = jobs.take(0.1)
+            if job is None:
+                continue
+            try:
+                t0 = time.perf_counter()
+                self._render(kind, job)
+                self.render_ms[kind].append((time.perf_counter() - t0) * 1e3)
+                del self.render_ms[kind][:-200]
+            except Exception as e:  # a failed render is a dropped frame, not a dead simulator
+                self.stats.drop(f"render_error:{kind}", repr(e))
+                log.exception("%s render failed", kind)
+
+    def _render(self, kind: str, job: _Job) -> None:
+        self.seq[kind] += 1
+        if kind == "camera":
+            fr = self.camera.render(self.world, job.poses, stamp_ns=job.stamp_ns)
+            ci = self.camera.info
+            info = msg.CameraInfo(ci.width, ci.height, np.asarray(ci.K, float), np.asarray(ci.D, float), ci.frame_id)
+            if self.config.camera_jpeg:
+                import cv2
+
+                ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+                m = msg.CameraImage(job.stamp_ns, self.seq[kind], "jpeg", None, jpg.tobytes(), info)
+            else:
+                m = msg.CameraImage(job.stamp_ns, self.seq[kind], "rgb8", fr.rgb, None, info)
+            self.pub_cam.put(m)
+        else:
+            sw = self.lidar.render(self.world, job.poses, stamp_ns=job.stamp_ns)
+            t_off = np.round(sw.time_offset_s.astype(np.float64) * 1e9).astype(np.int32)
+            self.pub_lidar.put(msg.PointCloud(sw.stamp_ns, self.seq[kind], sw.frame_id, sw.xyz_m.astype(np.float32),
+                                              sw.intensity.astype(np.float32), t_off, sw.ring.astype(np.uint16)))
+
+    def _truth(self) -> None:
+        tr = self.sim.truth()
+        self.pub_truth.put(msg.SimTruth(self.stamp(tr.time_s), np.asarray(tr.position_map_m, float),
+                                        np.asarray(tr.velocity_map_m_s, float), np.asarray(tr.quat_map_body_xyzw, float),
+                                        np.asarray(tr.omega_body_rad_s, float)))
+
+    def _touchdowns(self) -> None:
+        tds = self.sim.touchdowns
+        while self.seen_touchdowns < len(tds):
+            td = tds[self.seen_touchdowns]
+            self.seen_touchdowns += 1
+            x, y = float(td.position_map_m[0]), float(td.position_map_m[1])
+            safe, why = self.world.is_safe_landing(x, y, t_ns=self.stamp(td.time_s) - self.epoch_ns)
+            log.info("touchdown at (%.2f, %.2f), %.2f m/s, tilt %.1f deg: %s", x, y, td.vertical_velocity_m_s,
+                     np.degrees(td.tilt_rad), "SAFE" if safe else f"UNSAFE ({why})")
+            self.pub_touch.put(msg.SimTouchdown(self.stamp(td.time_s), np.asarray(td.position_map_m, float),
+                                                float(td.tilt_rad), float(td.vertical_velocity_m_s), bool(safe), why))
+
+    def publish_health(self):
+        for k, v in self.render_ms.items():
+            if v:
+                self.stats.counters[f"render_{k}_ms_p50"] = int(np.percentile(v, 50))
+        return super().publish_health()
+
+    def teardown(self) -> None:
+        self.stop_event.set()
+        for th in getattr(self, "_threads", []):
+            th.join(timeout=2.0)
+        server = getattr(self, "server", None)
+        if server is not None:
+            server.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="lars sim", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenario", default="default", help="scenario name (tools/sim/scenarios) or TOML file")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--config", help="SimConfig TOML (vehicle, zenoh, rates); flags override it")
+    p.add_argument("--vehicle-id", default=None)
+    p.add_argument("--connect", action="append", help="Zenoh endpoint of the router (repeatable)")
+    p.add_argument("--mavlink-port", type=int, default=None, help="UDP port MAVSDK listens on (default 14540)")
+    p.add_argument("--wind", type=float, nargs=3, metavar=("E", "N", "U"), help="mean wind, m/s, map frame")
+    p.add_argument("--gust", type=float, help="gust std, m/s")
+    p.add_argument("--write-calibration", metavar="FILE", help="write the vehicle's true extrinsics as a calibration file and exit")
+    args = p.parse_args(argv)
+    data: dict = {}
+    if args.config:
+        import tomllib
+
+        try:
+            data = tomllib.loads(Path(args.config).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            log.error("%s: %s", args.config, e)
+            return 2
+    data["scenario"] = args.scenario if args.scenario else data.get("scenario", "default")
+    if args.seed is not None:
+        data["seed"] = args.seed
+    if args.vehicle_id:
+        data["vehicle_id"] = args.vehicle_id
+    if args.connect:
+        data.setdefault("zenoh", {})["connect"] = args.connect
+    if args.mavlink_port:
+        data["mavlink_port"] = args.mavlink_port
+    if args.wind:
+        data.setdefault("vehicle", {})["wind_mps"] = args.wind
+    if args.gust is not None:
+        data.setdefault("vehicle", {})["gust_std_mps"] = args.gust
+    try:
+        cfg = parse_config(data, SimConfig, args.config or "<flags>")
+        if args.write_calibration:
+            scn = load_scenario(cfg.scenario, seed=cfg.seed)
+            Path(args.write_calibration).write_text(dump_toml(calibration_for(scn).model_dump(mode="json")))
+            return 0
+        load_scenario(cfg.scenario, seed=cfg.seed)  # a bad scenario stops here, with the key named
+    except (ConfigError, ScenarioError) as e:
+        log.error("%s", e)
+        return 2
+    setup_logging(cfg.log_level, "sim")
+    return SimService(cfg).run()
+
+
+__all__ = ["SimConfig", "SimService", "TruthBuffer", "calibration_for", "main", "ZenohSettings"]
