@@ -140,7 +140,7 @@ def test_recording_holds_bytes_types_schemas_and_times(recording):
         assert ch.message_encoding == "msgpack"
     log_times = [m.log_time for _, _, m in rows]
     assert log_times == sorted(log_times)
-    for schema, ch, m in rows:
+    for _schema, ch, m in rows:
         assert m.publish_time == _stamp(m.data), f"{ch.topic}: publish time is not the message stamp"
         lag_s = (m.log_time - m.publish_time) / 1e9
         assert 0 <= lag_s < 0.5, f"{ch.topic}: receive time {lag_s:.3f} s after the stamp"
