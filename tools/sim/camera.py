@@ -411,6 +411,12 @@ class Camera:
         K, w, h = self.info.K, self.info.width, self.info.height
         return (math.degrees(2 * math.atan(w / 2 / K[0, 0])), math.degrees(2 * math.atan(h / 2 / K[1, 1])))
 
+    def render_from_body(self, world: SimWorld, T_map_body: np.ndarray, stamp_ns: int = 0,
+                         lighting: LightingConfig | None = None, exposure: float = 1.0) -> CameraFrame:
+        """`render` from the vehicle pose: T_map_camera = T_map_body @ T_body_camera."""
+        return self.render(world, np.asarray(T_map_body, dtype=np.float64) @ self.T_body_camera, stamp_ns, lighting,
+                           exposure)
+
     def render(
         self,
         world: SimWorld,

@@ -135,6 +135,14 @@ class Lidar:
             raise LidarError("poses contain NaN or inf")
         return poses
 
+    def render_from_body(self, world: SimWorld, T_map_body: PoseSource, stamp_ns: int = 0) -> LidarSweep:
+        """`render` from vehicle poses (a (4,4), a (C,4,4) array or pose_at(t_ns) of T_map_body);
+        the mount T_body_lidar is applied here."""
+        if callable(T_map_body):
+            fn = T_map_body
+            return self.render(world, lambda t: np.asarray(fn(t), dtype=np.float64) @ self.T_body_lidar, stamp_ns)
+        return self.render(world, np.asarray(T_map_body, dtype=np.float64) @ self.T_body_lidar, stamp_ns)
+
     def render(self, world: SimWorld, T_map_lidar: PoseSource, stamp_ns: int = 0) -> LidarSweep:
         """Simulate one sweep starting at stamp_ns.
 

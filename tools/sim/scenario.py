@@ -57,6 +57,13 @@ class WorldConfig(_Model):
     patch_fraction: float = Field(0.08, ge=0.0, le=1.0)
     clear_start_radius_m: float = Field(5.0, ge=0.0, description="scattered objects keep out of it")
 
+    @model_validator(mode="after")
+    def _grid_size(self) -> WorldConfig:
+        n = self.size_m / self.resolution_m
+        if n > 4000:
+            raise ValueError(f"size_m / resolution_m = {n:.0f} cells per side; at most 4000 (coarsen resolution_m)")
+        return self
+
 
 class StartConfig(_Model):
     x_m: float = 0.0
@@ -430,8 +437,8 @@ def available_scenarios() -> list[str]:
 
 def _resolve_path(path_or_name: str | Path) -> Path:
     p = Path(path_or_name)
-    if p.suffix == ".toml" or p.exists() or len(p.parts) > 1:
-        if not p.exists():
+    if p.suffix == ".toml" or p.is_file() or len(p.parts) > 1:
+        if not p.is_file():
             raise ScenarioError(f"scenario file not found: {p}")
         return p
     candidate = SCENARIO_DIR / f"{p.name}.toml"

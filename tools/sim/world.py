@@ -1331,6 +1331,8 @@ class SimWorld:
         occl = self.scene.test_occlusions(o3d.core.Tensor(np.ascontiguousarray(np.concatenate([o, d], axis=1))),
                                           tnear=0.02).numpy()
         lit = (~occl).reshape(n, n).astype(np.float32)
+        if len(self._shadow_cache) >= 8:  # keep a few sun directions
+            self._shadow_cache.pop(next(iter(self._shadow_cache)))
         self._shadow_cache[key] = lit
         return lit
 

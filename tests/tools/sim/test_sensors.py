@@ -109,9 +109,12 @@ def test_lidar_moving_sweep_is_distorted_and_deskews(flat_world):
     e_early = np.abs(naive[early] - deskewed[early]).mean()
     e_late = np.abs(naive[late] - deskewed[late]).mean()
     assert e_late >= 3 * e_early, f"distortion early {e_early:.3f} m, late {e_late:.3f} m"
-    # an array of per-column poses gives the same sweep as the callable
+    # an array of per-column poses gives the same sweep as the callable, and so do body poses
     again = lidar.render(flat_world, poses, stamp_ns=0)
     assert again.xyz_m.tobytes() == moving.xyz_m.tobytes()
+    from_body = lidar.render_from_body(flat_world, lambda t: pose_at(t) @ np.linalg.inv(lidar.T_body_lidar), 0)
+    assert len(from_body) == len(moving)
+    assert np.abs(from_body.xyz_m - moving.xyz_m).max() <= 1e-3, "body-pose sweep differs from lidar-pose sweep"
 
 
 def test_lidar_rejects_bad_poses(flat_world):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from shared_schema.classes import LANDABLE, PAVED, PERSON, WATER
-from tools.sim.scenario import ScenarioError, available_scenarios, load_scenario, parse_scenario
+from tools.sim.scenario import SCENARIO_DIR, ScenarioError, available_scenarios, load_scenario, parse_scenario
 from tools.sim.world import Reason, SimWorld
 
 # ---------------------------------------------------------------------------------------------
@@ -23,8 +23,6 @@ def test_shipped_scenarios_load_by_name_and_path():
     for name in sorted(REQUIRED):
         scn = load_scenario(name)
         assert scn.name == name
-        from tools.sim.scenario import SCENARIO_DIR
-
         assert load_scenario(SCENARIO_DIR / f"{name}.toml") == scn, f"{name}: path and name load differently"
     assert load_scenario("default", seed=99).seed == 99
 
