@@ -233,7 +233,7 @@ def _albedo(tb: TextureBank, p: np.ndarray, n: np.ndarray, cls: np.ndarray, mat:
         concrete = tb.inst_choice[ik[k]] > 0.55
         base = np.where(concrete[:, None], tb.concrete, tb.asphalt) * tb.tint_sqrt[ik[k]]
         g = 1.0 + 0.10 * fine[k] + 0.07 * med[k] + 0.06 * coarse[k]
-        crack = np.abs(med[k]) < 0.02
+        crack = (np.abs(med[k]) < 0.015) & (coarse[k] > 0.5)  # thin cracks in weathered patches
         g = np.where(crack, g * 0.6, g)
         out[k] = base * g[:, None]
     k = grp(HARD_LAND)

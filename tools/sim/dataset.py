@@ -354,6 +354,7 @@ def render_tracking_set(
                 k_seq += 1
     meta = {
         "format_version": FORMAT_VERSION, "kind": "tracking_sequences", "layout": "UAV123/OTB: seq/img/%04d.png",
+        "bbox_convention": "x,y,w,h in pixels, x,y = top-left pixel (0-based), NaN line when not visible",
         "classes": list(CLASS_NAMES), "class_table_digest": class_table_digest(),
         "camera": info.to_dict() if info else None,
         "config": {"frames": cfg.frames, "rate_hz": cfg.rate_hz, "scenarios": list(scenarios), "seeds": list(seeds),

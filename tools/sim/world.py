@@ -341,6 +341,10 @@ class RayHits:
     def hit(self) -> np.ndarray:
         return self.geometry != Geometry.MISS
 
+    def __iter__(self):
+        """`t_m, class_id, normal = world.cast(origins, dirs)`."""
+        return iter((self.t_m, self.class_id, self.normal))
+
 
 @dataclass
 class SiteCheck:
