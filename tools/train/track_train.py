@@ -377,7 +377,7 @@ def train(
             history.append({k: round(float(out[k].detach()), 5) for k in ("loss", "cls", "box", "mask")})
             bar.update(1)
             bar.set_postfix(
-                loss=f"{lv:.3f}", cls=f"{float(out['cls']):.3f}", mask=f"{float(out['mask']):.3f}"
+                loss=f"{lv:.3f}", cls=f"{float(out['cls'].detach()):.3f}", mask=f"{float(out['mask'].detach()):.3f}"
             )
             if tc.checkpoint_every_iters and it % tc.checkpoint_every_iters == 0:
                 save_checkpoint(ckpt_dir / "last.pt", **state_dict(last))
