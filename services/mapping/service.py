@@ -48,6 +48,7 @@ class LioSettings(StrictModel):
     use_autopilot_prior: bool = False
     prior_position_std_m: float = Field(1.0, gt=0)
     prior_attitude_std_deg: float = Field(2.0, gt=0)
+    imu_wait_s: float = Field(0.1, ge=0, le=1.0)  # how long a sweep waits for the IMU that covers it
 
 
 class FusionSettings(StrictModel):
@@ -171,6 +172,9 @@ class MappingService(Service):
         self._next_sites = self._next_snapshot = 0.0
         self.last_sites: msg.LandingSites | None = None
         self._reported_sweep_drops = 0
+        self._pending: msg.PointCloud | None = None
+        self._last_imu_ns = -1
+        self._wait_since: float | None = None
 
     def _lio_config(self) -> LioConfig:
         s = self.config.lio
@@ -184,6 +188,7 @@ class MappingService(Service):
         for batch in self.imu.drain():
             for t, g, a in zip(batch.stamp_ns.tolist(), batch.gyro_radps, batch.accel_mps2):
                 self.lio.add_imu(int(t), g, a)
+            self._last_imu_ns = max(self._last_imu_ns, int(batch.stamp_ns[-1]))
         for m in self.mask_q.drain():
             self.masks.append(m)
         tel = self.telemetry.drain()
@@ -203,25 +208,46 @@ class MappingService(Service):
         self.stats.count("map_resets")
 
     def _sync_lio_counters(self) -> None:
-        # the core counts its drops by reason; mirror new ones into health
+        # the core counts by name; its drops go to health drops, the rest to counters
         for k, v in self.lio.stats.items():
-            if k in ("sweeps", "resets", "registered", "imu_samples"):
-                continue
             d = v - self._lio_counts.get(k, 0)
             if d > 0:
-                self.stats.drop(f"lio:{k}", n=d)
+                if k.startswith(("dropped_", "points_dropped")) or k == "imu_gaps":
+                    self.stats.drop(f"lio:{k}", n=d)
+                else:
+                    self.stats.count(f"lio:{k}", d)
             self._lio_counts[k] = v
 
     # ---- main loop --------------------------------------------------------------------------
     def step(self, timeout_s: float) -> None:
-        sweep = self.sweeps.take(timeout_s)
+        sweep = self._pending or self.sweeps.take(timeout_s)
+        self._pending = None
         self._feed_inputs()
         if self.sweeps.dropped > self._reported_sweep_drops:
             self.stats.drop("stale_sweep", n=self.sweeps.dropped - self._reported_sweep_drops)
             self._reported_sweep_drops = self.sweeps.dropped
         if sweep is not None:
-            self._process(sweep)
+            if self._imu_covers(sweep):
+                self._process(sweep)
+            else:  # IMU for the end of this sweep is still on its way: wait a little
+                self._pending = sweep
+                self.stop_event.wait(0.005)
         self._periodic()
+
+    def _imu_covers(self, sweep: msg.PointCloud) -> bool:
+        """True once IMU samples past the sweep's last point arrived, or after imu_wait_s."""
+        end = sweep.stamp_ns + (int(sweep.t_offset_ns.max()) if sweep.t_offset_ns.size else 0)
+        if self._last_imu_ns + self.calib.time_offset_lidar_to_imu_ns >= end:
+            self._wait_since = None
+            return True
+        now = time.monotonic()
+        if self._wait_since is None:
+            self._wait_since = now
+        if now - self._wait_since >= self.config.lio.imu_wait_s:
+            self._wait_since = None
+            self.stats.count("sweeps_without_full_imu")
+            return True
+        return False
 
     def _process(self, sweep: msg.PointCloud) -> None:
         res = self.lio.register_sweep(sweep.stamp_ns, sweep.xyz, sweep.t_offset_ns, sweep.ring)

@@ -1,0 +1,115 @@
+"""The mapping service on a real bus, fed a synthetic descent (IMU + sweeps + masks) with known truth."""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent / "lio"))
+import lio_synth as synth  # noqa: E402
+
+from services.mapping.service import MappingConfig, MappingService  # noqa: E402
+from services.runtime import Bus, Fifo, open_session  # noqa: E402
+from services.runtime.calibration import Calibration  # noqa: E402
+from services.runtime.config import dump_toml  # noqa: E402
+from shared_schema import Keys  # noqa: E402
+from shared_schema import messages as m  # noqa: E402
+from shared_schema.classes import PAVED  # noqa: E402
+from shared_schema.keys import (IMU, LIDAR_POINTS, MAPPING_MAP, MAPPING_ODOMETRY, MAPPING_SITES,  # noqa: E402
+                                VISION_MASK)
+
+# nadir camera: optical axis = body -z, image top = body forward
+T_BODY_CAMERA = np.array([[0, -1, 0, 0], [-1, 0, 0, 0], [0, 0, -1, -0.05], [0, 0, 0, 1.0]])
+K = np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]])
+
+
+@pytest.fixture
+def mapping(tmp_path, client_settings):
+    calib = Calibration(T_body_camera=T_BODY_CAMERA.tolist(), T_body_lidar=synth.T_BODY_LIDAR.tolist())
+    cpath = tmp_path / "calib.toml"
+    cpath.write_text(dump_toml(calib.model_dump(mode="json")))
+    cfg = MappingConfig(vehicle_id="mp", zenoh=client_settings, calibration=str(cpath),
+                        sites={"rate_hz": 4.0, "search_radius_m": 12.0}, snapshot={"rate_hz": 2.0})
+    svc = MappingService(cfg)
+    t = threading.Thread(target=svc.run, daemon=True)
+    t.start()
+    yield svc
+    svc.request_stop()
+    t.join(timeout=10)
+    assert not t.is_alive()
+
+
+def test_descent_gives_odometry_map_and_a_site(mapping, client_settings):
+    keys = Keys("mp")
+    traj = synth.Trajectory(t_hover=0.5, t_end=6.5, z0=10.0, z_end=3.0, dx=4.0, dy=1.0, yaw_end=0.6)
+    world = synth.cluttered_world(seed=1)
+    with open_session(client_settings) as s:
+        bus = Bus(s, keys)
+        odo, sites, maps = Fifo(1000), Fifo(1000), Fifo(100)
+        bus.subscribe(MAPPING_ODOMETRY, odo.put)
+        bus.subscribe(MAPPING_SITES, sites.put)
+        bus.subscribe(MAPPING_MAP, maps.put)
+        pub_imu, pub_pts, pub_mask = bus.publisher(IMU), bus.publisher(LIDAR_POINTS), bus.publisher(VISION_MASK)
+        time.sleep(1.0)  # the service's subscriptions propagate
+        st, gy, ac = synth.imu_samples(traj, 0.0, 7.2)
+        info = m.CameraInfo(320, 240, K, np.zeros(5))
+        mask = np.full((240, 320), PAVED, np.uint8)
+        sent_imu = 0
+        t_wall = time.monotonic()
+        for k, t0 in enumerate(np.arange(0.3, 7.0, 0.1)):
+            sw = synth.lidar_sweep(world, traj, t0, n_cols=900, seed=k)
+            end_ns = int(round((t0 + 0.1) * 1e9))
+            j = int(np.searchsorted(st, end_ns, side="right"))
+            pub_imu.put(m.ImuBatch("imu", st[sent_imu:j], gy[sent_imu:j], ac[sent_imu:j]))
+            sent_imu = j
+            pub_mask.put(m.LabelMask.from_labels(mask, stamp_ns=end_ns, seq=k, info=info, class_digest="x", model="const"))
+            xyz = sw.xyz
+            if k == 30:  # bad input mid-flight: NaN points and an empty sweep
+                xyz = xyz.copy()
+                xyz[:500] = np.nan
+                pub_pts.put(m.PointCloud(sw.stamp_ns - 1, 999, "lidar", np.zeros((0, 3), "f4"), np.zeros(0, "f4"),
+                                         np.zeros(0, "i4"), np.zeros(0, "u2")))
+            pub_pts.put(m.PointCloud(sw.stamp_ns, k, "lidar", xyz, np.zeros(len(xyz), "f4"),
+                                     sw.t_offset_ns.astype(np.int32), sw.ring))
+            time.sleep(max(0.0, t_wall + 0.1 * (k + 1) - time.monotonic()))  # 10 Hz, real time
+        time.sleep(1.5)
+        odos = odo.drain()
+        assert len(odos) >= 55, f"{len(odos)} odometry messages for 67 sweeps; drops {mapping.stats.snapshot()[1]}"
+        # the map frame's origin is the start pose: compare displacements
+        t = np.array([o.stamp_ns for o in odos]) / 1e9
+        est = np.array([o.position_m for o in odos])
+        _, p_true = traj.pose(t)
+        _, p0 = traj.pose(np.array([0.0]))
+        err = np.linalg.norm((est - est[0]) - (p_true - p_true[0]), axis=1)
+        assert np.sqrt(np.mean(err ** 2)) <= 0.15, f"ATE {np.sqrt(np.mean(err ** 2)):.3f} m, max {err.max():.3f} m"
+        drops = mapping.stats.snapshot()[1]
+        assert any(k.startswith("lio:") for k in drops), f"bad sweep not counted: {drops}"
+        sl = sites.drain()
+        assert sl, "no landing_sites message"
+        last = sl[-1]
+        assert last.sites, f"no site: {last.no_site_reason}, rejected {last.rejected}"
+        best = last.sites[0]
+        assert best.class_id == PAVED
+        ground_z_map = -p0[0, 2] + est[0, 2]  # ground at truth z = 0
+        assert abs(best.position_m[2] - ground_z_map) < 0.15, f"site z {best.position_m[2]:.2f}, ground {ground_z_map:.2f}"
+        xy_world = best.position_m[:2] - est[0, :2] + p0[0, :2]
+        for lo, hi in world.boxes:  # not on or beside a box
+            dx = max(lo[0] - xy_world[0], 0, xy_world[0] - hi[0])
+            dy = max(lo[1] - xy_world[1], 0, xy_world[1] - hi[1])
+            assert np.hypot(dx, dy) > 0.5, f"site {xy_world} within 0.5 m of a box {lo}..{hi}"
+        snaps = maps.drain()
+        assert snaps and snaps[-1].points.shape[0] > 1000
+        seen = snaps[-1].confidence > 0  # voxels the camera saw (its footprint is far smaller than the LiDAR's)
+        assert seen.sum() > 500, f"only {seen.sum()} labelled voxels"
+        assert (snaps[-1].labels[seen] == PAVED).mean() > 0.99, "labelled voxels do not carry the masks' label"
+        # reset on operator command
+        s.put(keys.gcs_command("reset_map"), m.OperatorCommand(time.time_ns(), "reset_map", "test", 1).encode())
+        deadline = time.monotonic() + 5
+        while mapping.stats.snapshot()[0].get("map_resets", 0) < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert mapping.stats.snapshot()[0].get("map_resets") == 1
