@@ -814,7 +814,7 @@ class Mission:
             elif self.phase == HOLD and self._hold_kind in ("track_lost",):
                 self._hold_kind = f"{ev.name}_lost"
         else:
-            self._notice("info", f"{ev.name} service is back")
+            self._notice("info", f"{ev.name} service is {'alive' if was is None else 'back'}")
             if self.phase == HOLD and self._hold_kind in ("vision_lost", "mapping_lost") and self.link_ok:
                 self._resume_from_hold(f"{ev.name} back")
 

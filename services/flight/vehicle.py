@@ -624,3 +624,41 @@ class VehicleAdapter:
 def enu_from_ned_obj(obj, n: str, e: str, d: str) -> np.ndarray:
     """A MAVSDK NED struct (attributes ``n``, ``e``, ``d``) as a map ENU vector (3,)."""
     return ned_to_enu(np.array([float(getattr(obj, n)), float(getattr(obj, e)), float(getattr(obj, d))]))
+
+
+# --------------------------------------------------------------------------------------------
+# Glue for the service shell: mission commands in, mission telemetry out
+# --------------------------------------------------------------------------------------------
+
+
+async def execute(vehicle: VehicleAdapter, cmd) -> CommandResult | None:
+    """Carry out one ``services.flight.mission`` command on the vehicle; None for commands that
+    are not for the vehicle (RequestTrack, StopTrack, PhaseChanged, Notice)."""
+    from . import mission as m
+
+    if isinstance(cmd, m.VelocitySetpoint):
+        return await vehicle.set_velocity(cmd.v_map, cmd.yaw_rad, cmd.yaw_rate_rad_s)
+    if isinstance(cmd, m.PositionSetpoint):
+        return await vehicle.set_position(cmd.p_map, cmd.yaw_rad)
+    if isinstance(cmd, m.Arm):
+        return await vehicle.arm()
+    if isinstance(cmd, m.Takeoff):
+        return await vehicle.takeoff(cmd.alt_m)
+    if isinstance(cmd, m.Hold):
+        return await vehicle.hold()
+    if isinstance(cmd, m.Land):
+        return await vehicle.land()
+    if isinstance(cmd, m.ReturnToLaunch):
+        return await vehicle.return_to_launch()
+    if isinstance(cmd, m.Disarm):
+        return await vehicle.disarm()
+    return None
+
+
+def to_mission_telemetry(tel: VehicleTelemetry, now_s: float):
+    """A ``VehicleTelemetry`` as the mission core's ``Telemetry`` event at ``now_s``."""
+    from . import mission as m
+
+    landed = tel.landed_state == "ON_GROUND" or (tel.landed_state == "UNKNOWN" and not tel.in_air)
+    return m.Telemetry(now_s, tel.position_map.copy(), tel.velocity_map.copy(), tel.yaw_rad, tel.armed,
+                       tel.in_air, landed, tel.battery_remaining)

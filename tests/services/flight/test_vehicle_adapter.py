@@ -117,6 +117,98 @@ def test_fly_takeoff_offboard_velocity_clipping_position_land_disarm(subprocess_
     assert r["wall_s"] < 45.0, f"scenario took {r['wall_s']:.1f} s"
 
 
+def test_mission_core_in_the_loop_takeoff_search_land_now(subprocess_env):
+    r = _run_scenario("mission", subprocess_env)
+    phases = [p for p, _ in r["phases"]]
+    assert phases == ["TAKEOFF", "SEARCH", "FINAL", "LANDED", "DISARMED"], r["phases"]
+    assert not r["failed_commands"], r["failed_commands"]
+    # the first search leg goes east (+x map) at search altitude: frames agree end to end
+    assert r["search_east_truth_m"] >= 4.0 - 0.7 - 0.1, r["search_east_truth_m"]
+    assert abs(r["search_alt_truth_m"] - 6.0 - 0.15) <= 0.5, r["search_alt_truth_m"]
+    assert r["final_phase"] == "DISARMED" and not r["armed_truth"] and r["on_ground_truth"]
+    assert r["wall_s"] < 45.0, f"scenario took {r['wall_s']:.1f} s"
+
+
+# ---- frames and limits (pure, no MAVSDK) -----------------------------------------------------
+
+
+def test_enu_ned_and_yaw_conversions():
+    from services.flight import geometry as G
+
+    np.testing.assert_allclose(G.enu_to_ned([1.0, 0.0, 0.0]), [0.0, 1.0, 0.0])  # east
+    np.testing.assert_allclose(G.enu_to_ned([0.0, 1.0, 0.0]), [1.0, 0.0, 0.0])  # north
+    np.testing.assert_allclose(G.enu_to_ned([0.0, 0.0, 2.0]), [0.0, 0.0, -2.0])  # up is -down
+    rng = np.random.default_rng(3)
+    for v in rng.normal(size=(20, 3)):
+        np.testing.assert_allclose(G.ned_to_enu(G.enu_to_ned(v)), v)
+    assert G.yaw_enu_to_ned(0.0) == pytest.approx(math.pi / 2)  # facing east: heading 90 deg
+    assert G.yaw_enu_to_ned(math.pi / 2) == pytest.approx(0.0)  # facing north: heading 0
+    assert G.yaw_enu_to_ned(-math.pi / 2) == pytest.approx(-math.pi)  # south: heading 180 (wrapped)
+    for y in np.linspace(-3.1, 3.1, 25):
+        assert math.remainder(G.yaw_ned_to_enu(G.yaw_enu_to_ned(y)) - y, 2 * math.pi) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_attitude_conversion_matches_the_simulator_independently():
+    from services.flight import geometry as G
+    from tools.sim.mavlink_vehicle import quat_wxyz, rotation_ned_frd
+    from tools.sim.vehicle import quat_from_rotvec, quat_to_rotmat
+
+    rng = np.random.default_rng(7)
+    for rv in rng.normal(scale=1.2, size=(30, 3)):
+        R_map_flu = quat_to_rotmat(quat_from_rotvec(rv))
+        w, x, y, z = quat_wxyz(rotation_ned_frd(R_map_flu))  # what goes over MAVLink
+        q = G.quat_ned_frd_to_map_flu_xyzw(w, x, y, z)
+        err = np.abs(quat_to_rotmat(q) - R_map_flu).max()
+        assert err <= 1e-9, f"rotation {rv}: attitude off by {err}"
+        yaw_truth = math.atan2(R_map_flu[1, 0], R_map_flu[0, 0])
+        assert math.remainder(G.yaw_of_quat_xyzw(q) - yaw_truth, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
+
+
+@pytest.mark.parametrize(
+    "v, yaw_rate, expect_v, expect_rate, clipped",
+    [
+        ((1.0, 1.0, 0.5), None, (1.0, 1.0, 0.5), None, False),
+        ((3.0, 4.0, 0.0), None, (1.2, 1.6, 0.0), None, True),  # 5 m/s -> 2 m/s, direction kept
+        ((0.0, 0.0, 4.0), None, (0.0, 0.0, 1.0), None, True),
+        ((0.0, 0.0, -4.0), None, (0.0, 0.0, -1.0), None, True),
+        ((0.0, 0.0, 0.0), -3.0, (0.0, 0.0, 0.0), -0.8, True),
+        ((0.0, 0.0, 0.0), 0.3, (0.0, 0.0, 0.0), 0.3, False),
+    ],
+)
+def test_velocity_clipping(v, yaw_rate, expect_v, expect_rate, clipped):
+    from services.flight.vehicle import VehicleAdapter, VehicleConfig, VehicleLimits
+
+    a = VehicleAdapter(VehicleConfig(limits=VehicleLimits(**LIMITS)))
+    out, rate, was = a.clip_velocity(np.array(v), yaw_rate)
+    np.testing.assert_allclose(out, expect_v, atol=1e-12)
+    assert rate == (None if expect_rate is None else pytest.approx(expect_rate)) and was == clipped
+
+
+def test_position_step_clipping_and_config_validation():
+    from services.flight.vehicle import VehicleAdapter, VehicleConfig, VehicleConfigError, VehicleLimits
+
+    a = VehicleAdapter(VehicleConfig(limits=VehicleLimits(**LIMITS)))
+    a._pos_map = np.array([1.0, 2.0, 3.0])
+    p, was = a.clip_position(np.array([13.0, 2.0, 8.0]))
+    assert was and np.linalg.norm(p - a._pos_map) == pytest.approx(5.0)
+    np.testing.assert_allclose((p - a._pos_map) / 5.0, np.array([12.0, 0.0, 5.0]) / 13.0)
+    p, was = a.clip_position(np.array([2.0, 2.0, 3.0]))
+    assert not was and np.allclose(p, [2.0, 2.0, 3.0])
+    with pytest.raises(VehicleConfigError, match="setpoint_rate_hz"):
+        VehicleConfig(setpoint_rate_hz=5.0)
+    with pytest.raises(VehicleConfigError, match="max_xy_speed_m_s"):
+        VehicleConfig(limits=VehicleLimits(max_xy_speed_m_s=float("nan")))
+
+
+def test_commands_without_a_link_are_refused_not_raised():
+    from services.flight.vehicle import VehicleAdapter
+
+    a = VehicleAdapter()
+    for coro in (a.arm(), a.takeoff(5.0), a.land(), a.set_velocity([1.0, 0.0, 0.0]), a.set_position([0, 0, 5.0])):
+        res = asyncio.run(coro)
+        assert res.ok is False and "link" in res.error, res
+
+
 # ---- scenarios (subprocess) ------------------------------------------------------------------
 
 
@@ -309,6 +401,58 @@ async def _scenario_flight(port: int) -> dict:
     return out
 
 
+async def _scenario_mission(port: int) -> dict:
+    """The mission core in the loop: PREFLIGHT -> TAKEOFF -> SEARCH (flies the first legs) ->
+    operator land_now -> LANDED -> DISARMED, every command through ``execute``."""
+    from services.flight import mission as M
+    from services.flight.vehicle import execute, to_mission_telemetry
+
+    rec = _Recorder()
+    server = _make_server(port, rec)
+    server.start()
+    v = _adapter(port)
+    out: dict = {"phases": [], "failed_commands": [], "max_xy_speed_cmd": 0.0}
+    cfg = M.MissionConfig(takeoff_alt_m=3.0, search_alt_m=6.0, map_alt_m=4.0, map_min_alt_m=3.5,
+                          search_leg_m=4.0, search_extent_m=8.0, waypoint_tolerance_m=0.7)
+    mission = M.Mission(cfg)
+    try:
+        await v.connect()
+        await v.wait_healthy(15.0)
+        start = server.truth().position_map_m.copy()
+        t0 = time.monotonic()
+        clock = lambda: time.monotonic() - t0  # noqa: E731
+        for name in ("vision", "mapping"):
+            mission.handle(M.ServiceAlive(clock(), name, True))
+        sent_land_now = False
+        next_t = time.monotonic()
+        while mission.phase not in M.TERMINAL and clock() < 35.0:
+            cmds = mission.handle(to_mission_telemetry(v.latest(), clock()))
+            if mission.phase == M.SEARCH and mission._wp_index >= 2 and not sent_land_now:
+                out["search_east_truth_m"] = float(server.truth().position_map_m[0] - start[0])
+                out["search_alt_truth_m"] = float(server.truth().position_map_m[2])
+                cmds += mission.handle(M.OperatorCommand(clock(), "land_now"))
+                sent_land_now = True
+            cmds += mission.handle(M.Tick(clock()))
+            for c in cmds:
+                if isinstance(c, M.PhaseChanged):
+                    out["phases"].append([c.new, c.reason])
+                res = await execute(v, c)
+                if res is not None and not res.ok:
+                    out["failed_commands"].append([res.command, res.error])
+                if res is not None and res.sent and "v_map" in res.sent:
+                    out["max_xy_speed_cmd"] = max(out["max_xy_speed_cmd"], float(np.linalg.norm(res.sent["v_map"][:2])))
+            next_t += 0.1
+            await asyncio.sleep(max(0.0, next_t - time.monotonic()))  # the control loop's 10 Hz tick
+        out["final_phase"] = mission.phase
+        out["mission_s"] = clock()
+        out["armed_truth"] = bool(server.truth().armed)
+        out["on_ground_truth"] = bool(server.truth().on_ground)
+    finally:
+        await v.close()
+        server.stop()
+    return out
+
+
 def _main(argv: list[str]) -> int:
     import logging
 
@@ -316,7 +460,7 @@ def _main(argv: list[str]) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("tools.sim").setLevel(logging.WARNING)
     name, port = argv[0], int(argv[1])
-    fn = {"ground": _scenario_ground, "flight": _scenario_flight}[name]
+    fn = {"ground": _scenario_ground, "flight": _scenario_flight, "mission": _scenario_mission}[name]
     out = asyncio.run(fn(port))
     sys.stdout.write("RESULT " + json.dumps(out) + "\n")
     sys.stdout.flush()
