@@ -578,6 +578,7 @@ class Mission:
         self._tracking = False
         self._target_ground_xy: np.ndarray | None = None
         self._approach_yaw: float | None = None
+        self._rerequest_pending = False
         self._hold_xy: np.ndarray | None = None
         self._hold_z: float | None = None
         self._proposed: Site | None = None
@@ -933,7 +934,8 @@ class Mission:
             self._notice("warning", f"cannot resume: {missing} is gone")
             return
         target = self._resume or SEARCH
-        self._goto(target, reason, resumed=True)
+        # a vision restart forgets the track: ask again for the area below (APPROACH)
+        self._goto(target, reason, resumed=True, rerequest=self._hold_kind == "vision_lost")
 
     def _on_timeout(self) -> None:
         p, t = self.phase, self._phase_time()
@@ -1052,9 +1054,14 @@ class Mission:
         self._search_yaw = self._yaw()
 
     def _enter_approach(self, resumed: bool = False, candidate: CandidateInfo | None = None,
-                        ground_xy: np.ndarray | None = None, **_) -> None:
+                        ground_xy: np.ndarray | None = None, rerequest: bool = False, **_) -> None:
         if resumed:
+            self._rerequest_pending = rerequest
+            if rerequest:
+                self._tracking, self._track = False, None
+                self._rerequest()
             return
+        self._rerequest_pending = False
         self._request_id += 1
         self._tracking = False
         self._track = None
@@ -1063,6 +1070,34 @@ class Mission:
         bbox = None if candidate is None or candidate.bbox_xywh is None else np.asarray(candidate.bbox_xywh, float)
         self._emit(RequestTrack(self._request_id, None if candidate is None else candidate.id,
                                 None if self._cands is None else self._cands.seq, bbox))
+
+    def _rerequest(self) -> None:
+        """Request the track again for the fresh candidate nearest the area being approached."""
+        c = self.cfg
+        if not self._fresh(self._cands, c.candidates_max_age_s) or self._target_ground_xy is None:
+            return
+        h = self._height()
+        cands = self._cands
+        m_per_px = 2.0 * max(h, 0.1) * math.tan(math.radians(c.camera_hfov_deg) / 2.0) / cands.width
+        best = None
+        for cand in cands.candidates:
+            if priority_rank(int(cand.class_id)) >= len(LANDING_PRIORITY):
+                continue
+            if cand.offset_m is not None and _finite(cand.offset_m):
+                off_cam = np.asarray(cand.offset_m, dtype=float)
+            else:
+                off_cam = (np.asarray(cand.centroid_px, float) - [cands.width / 2.0, cands.height / 2.0]) * m_per_px
+            ground = self._pos()[:2] + camera_offset_to_map(off_cam, self._yaw(), self._R_cam)
+            d = float(np.linalg.norm(ground - self._target_ground_xy))
+            if best is None or d < best[0]:
+                best = (d, cand)
+        if best is None or best[0] > c.excluded_area_radius_m:
+            return
+        self._rerequest_pending = False
+        self._request_id += 1
+        cand = best[1]
+        bbox = None if cand.bbox_xywh is None else np.asarray(cand.bbox_xywh, float)
+        self._emit(RequestTrack(self._request_id, cand.id, cands.seq, bbox))
 
     def _enter_map(self, **_) -> None:
         self._hold_xy = self._pos()[:2].copy()
@@ -1221,6 +1256,8 @@ class Mission:
     def _step_approach(self) -> None:
         c = self.cfg
         tr = self._track
+        if self._rerequest_pending:
+            self._rerequest()
         if tr is None or tr.state != "TRACKING" or not self._fresh(tr, c.track_max_age_s):
             self._velocity(np.zeros(3), self._approach_yaw)  # wait for the tracker, hovering
             return

@@ -689,8 +689,14 @@ def test_vision_lost_holds_and_resumes_when_back(phase):
     assert r.phase == M.HOLD and r.mission.state().hold_kind == "vision_lost"
     assert isinstance(r.of(M.Hold)[-1], M.Hold)
     r.run(2)
+    n_req = len(r.of(M.RequestTrack))
     r.alive("vision")
     assert r.phase == phase and "vision back" in r.mission.reason
+    if phase == M.APPROACH:  # the restarted tracker knows nothing: the area below is requested again
+        reqs = r.of(M.RequestTrack)
+        assert len(reqs) == n_req + 1 and reqs[-1].candidate_id == 7, reqs
+        r.run(2)
+        assert r.phase == M.APPROACH and r.mission._tracking, "servoing on the new track"
 
 
 def test_vision_lost_timeout_climbs_and_searches_again():
