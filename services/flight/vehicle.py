@@ -48,10 +48,6 @@ from .geometry import (
 logger = logging.getLogger(__name__)
 
 
-class VehicleError(RuntimeError):
-    """Base of the adapter's errors."""
-
-
 class VehicleLinkError(ConnectionError):
     """No autopilot found, or the link to it is down."""
 
