@@ -619,6 +619,8 @@ class SiamTracker:
         s_x = s_z * b.search_size / b.template_size
         crop = crop_square(frame, center, s_x, b.search_size)
         score, ltrb, mask = b.search(crop, self._kernel)
+        score = np.nan_to_num(np.asarray(score, np.float64), nan=0.0, posinf=0.0, neginf=0.0)  # a broken model: no target
+        ltrb = np.nan_to_num(np.asarray(ltrb, np.float64), nan=1.0, posinf=1.0, neginf=1.0)
         p = self._points
         px, py = p[None, :], p[:, None]
         l_, t_, r_, b_ = (ltrb[k].astype(np.float64) for k in range(4))
@@ -659,9 +661,9 @@ class SiamTracker:
         self._frames_low = 0
         center, size = self._decode(out, idx)
         lr = float(penalty[idx]) * raw * c.size_lr
-        self._size = np.maximum((1.0 - lr) * self._size + lr * size, c.min_size_px)
-        self._center = center
         hgt, wid = self._hw
+        self._size = np.clip((1.0 - lr) * self._size + lr * size, c.min_size_px, [wid, hgt])
+        self._center = center
         if box_visible_fraction(self._bbox(), wid, hgt) < c.min_visible_fraction:
             return self._go_lost(res, "target left the view")
         res.bbox_xywh = self._bbox()

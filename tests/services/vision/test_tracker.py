@@ -186,6 +186,20 @@ def test_bad_input():
     assert r.state == TRACKING
 
 
+class _NanBackend(CorrelationBackend):
+    def search(self, crop, kernel):
+        score, box, mask = super().search(crop, kernel)
+        return np.full_like(score, np.nan), np.full_like(box, np.nan), mask
+
+
+def test_broken_model_output_gives_lost_not_a_crash():
+    frames, boxes, _ = make_frames(8, seed=8)
+    tr = SiamTracker(_NanBackend(), TrackerConfig(backend="correlation", lost_frames=3))
+    tr.init(frames[0], boxes[0])
+    states = [tr.track(frames[k]).state for k in range(1, 8)]
+    assert states[2:] == [LOST] * 5, f"NaN scores should end in LOST after 3 frames, got {states}"
+
+
 # --------------------------------------------------------------------------- ONNX backend
 
 
