@@ -1,12 +1,16 @@
-"""Fixtures of the deploy tests: systemd-analyze on unit files."""
+"""Fixtures of the deploy tests: systemd-analyze on unit files; helpers next to the tests importable."""
 
 from __future__ import annotations
 
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+
+# helper modules (secure_bus.py) live next to the tests
+sys.path.append(str(Path(__file__).resolve().parent))
 
 
 @pytest.fixture

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import free_port
+from secure_bus import Net, render
 
 from services.runtime import (
     Bus,
@@ -31,7 +32,6 @@ from shared_schema.keys import IMU
 from shared_schema.messages import ImuBatch, OperatorCommand
 from tools import certs
 
-SECURE = Path(__file__).resolve().parents[2] / "deploy" / "zenoh" / "secure"
 KEYS = Keys("t1")
 SETTLE_S = 0.3  # declarations reach the router and back
 DENY_WAIT_S = 0.5  # how long after the control sample a denied one would still have to arrive
@@ -42,36 +42,6 @@ def pki(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tls")
     certs.generate(out, certs.parse_hosts("compute,vision,ground-op,ground-obs"))
     return out
-
-
-def render(name: str, tls_dir: Path, port: int, dest: Path, **replace: str) -> Path:
-    """The shipped file with the cert directory, the router address and port rewritten."""
-    text = (SECURE / name).read_text().replace("/etc/lars/tls/", f"{tls_dir}/")
-    text = re.sub(r"tls/[A-Za-z0-9.\-]+:7447", f"tls/127.0.0.1:{port}", text)
-    for old, new in replace.items():
-        assert old in text, f"{name} has no {old!r}"
-        text = text.replace(old, new)
-    dest.mkdir(parents=True, exist_ok=True)
-    out = dest / name
-    out.write_text(text)
-    return out
-
-
-class Net:
-    def __init__(self, pki: Path, tmp: Path) -> None:
-        self.pki, self.tmp, self.port = pki, tmp, free_port()
-        self.sessions: list[zenoh.Session] = []
-        self.router = self.open("router.json5")
-
-    def open(self, name: str, retry_s: float = 5.0, **replace: str) -> zenoh.Session:
-        path = render(name, self.pki, self.port, self.tmp / "zenoh", **replace)
-        s = open_session(ZenohSettings(config_file=str(path)), retry_s=retry_s)
-        self.sessions.append(s)
-        return s
-
-    def close(self) -> None:
-        for s in reversed(self.sessions):
-            s.close()
 
 
 @pytest.fixture
