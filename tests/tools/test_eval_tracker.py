@@ -8,7 +8,15 @@ import numpy as np
 import pytest
 from support.track_synth import make_frames, write_sequence
 
-from tools.eval_tracker import THRESHOLDS, centre_error, iou_xywh, main, mil_create, sequence_metrics, success_curve
+from tools.eval_tracker import (
+    THRESHOLDS,
+    centre_error,
+    iou_xywh,
+    main,
+    mil_create,
+    sequence_metrics,
+    success_curve,
+)
 
 
 def _gt(n: int = 20, w: float = 30.0, h: float = 20.0) -> np.ndarray:
