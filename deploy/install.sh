@@ -158,6 +158,9 @@ fi
 mkdir_ 0755 "$PREFIX"
 if [[ $VENV -eq 1 ]]; then
   PY="${PYTHON:-python3}"
+  if [[ -n "$ROOT" ]]; then
+    say "note: a venv is not relocatable; its scripts will point at $ROOT$PREFIX (use --no-venv for an image)"
+  fi
   run "$PY" -m venv "$(R "$PREFIX/venv")"
   run "$(R "$PREFIX/venv/bin/python")" -m pip install --upgrade pip
   run "$(R "$PREFIX/venv/bin/python")" -m pip install "$SRC[$EXTRAS]"
