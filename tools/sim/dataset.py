@@ -207,8 +207,13 @@ class LandingArea:
 
     cells: np.ndarray  # (n, n) bool over world.classes
     center_xy: tuple[float, float]
-    class_id: int
+    class_id: int  # the area's class; -1 for a region that is not one class (fallback disk)
     area_m2: float
+    cells_grown: np.ndarray | None = None  # cells dilated by one, the fine raster decides inside
+
+    def __post_init__(self) -> None:
+        if self.cells_grown is None and self.class_id >= 0:
+            self.cells_grown = ndimage.binary_dilation(self.cells)
 
 
 def choose_landing_area(world: SimWorld, rng: np.random.Generator, cfg: TrackingConfig = TrackingConfig(),
@@ -249,19 +254,22 @@ def choose_landing_area(world: SimWorld, rng: np.random.Generator, cfg: Tracking
         raise DatasetError(f"world {world.scenario.name!r} seed {world.seed} has no safe landing area")
     X, Y = np.meshgrid(world.x0 + (np.arange(world.n) + 0.5) * res, world.y0 + (np.arange(world.n) + 0.5) * res)
     cells = np.hypot(X - best[0], Y - best[1]) <= 5.0
-    cl = int(world.class_at(best[0], best[1]))
-    return LandingArea(cells, (best[0], best[1]), cl, float(cells.sum() * res * res))
+    return LandingArea(cells, (best[0], best[1]), -1, float(cells.sum() * res * res))
 
 
 def area_mask(world: SimWorld, frame_points_m: np.ndarray, geometry: np.ndarray, area: LandingArea) -> np.ndarray:
-    """(H,W) bool: pixels that see the area's terrain (not occluded by objects)."""
+    """(H,W) bool: pixels that see the area's terrain (not occluded by objects); the edge follows
+    the fine class raster, so it matches the label image."""
     p = frame_points_m
     ok = (geometry == Geometry.TERRAIN) & np.isfinite(p[..., 0])
     ix = np.floor((np.nan_to_num(p[..., 0]) - world.x0) / world.resolution_m).astype(np.int64)
     iy = np.floor((np.nan_to_num(p[..., 1]) - world.y0) / world.resolution_m).astype(np.int64)
     ok &= (ix >= 0) & (ix < world.n) & (iy >= 0) & (iy < world.n)
+    grown = area.cells_grown if area.cells_grown is not None else area.cells
     out = np.zeros(ok.shape, dtype=bool)
-    out[ok] = area.cells[iy[ok], ix[ok]]
+    out[ok] = grown[iy[ok], ix[ok]]
+    if area.class_id >= 0:
+        out[ok] &= world.class_at(p[..., 0][ok], p[..., 1][ok]) == area.class_id
     return out
 
 
@@ -346,11 +354,12 @@ def render_tracking_set(
                 (sd / "groundtruth_rect.txt").write_text("\n".join(lines) + "\n")
                 seqs.append({
                     "dir": sd.name, "scenario": name, "seed": scn.seed, "frames": len(poses),
-                    "visible_frames": visible, "area_class": CLASS_NAMES[area.class_id],
+                    "visible_frames": visible,
+                    "area_class": CLASS_NAMES[area.class_id] if area.class_id >= 0 else "mixed",
                     "area_center_xy_m": list(area.center_xy), "area_m2": area.area_m2, "frames_meta": frames_meta,
                 })
-                logger.info("tracking: %s seed %d -> %s (%s area %.0f m2, visible %d/%d)", name, scn.seed, sd.name,
-                            CLASS_NAMES[area.class_id], area.area_m2, visible, len(poses))
+                logger.info("tracking: %s seed %d -> %s (class %d area %.0f m2, visible %d/%d)", name, scn.seed,
+                            sd.name, area.class_id, area.area_m2, visible, len(poses))
                 k_seq += 1
     meta = {
         "format_version": FORMAT_VERSION, "kind": "tracking_sequences", "layout": "UAV123/OTB: seq/img/%04d.png",

@@ -56,6 +56,7 @@ class WorldConfig(_Model):
     patch_class: LandName | None = "hard_land"
     patch_fraction: float = Field(0.08, ge=0.0, le=1.0)
     clear_start_radius_m: float = Field(5.0, ge=0.0, description="scattered objects keep out of it")
+    label_supersample: int = Field(4, ge=1, le=8, description="class raster is this many times finer than the mesh")
 
     @model_validator(mode="after")
     def _grid_size(self) -> WorldConfig:

@@ -11,7 +11,8 @@
 
 Frames: everything is in `map` (x east, y north, z up, metres). Time: integer ns.
 Grid convention: `heights[iy, ix]` is the vertex at x = x0 + ix*res, y = y0 + iy*res;
-`classes[iy, ix]` is the cell [x0 + ix*res, x0 + (ix+1)*res) x [y0 + iy*res, ...).
+`classes[iy, ix]` is the cell [x0 + ix*res, x0 + (ix+1)*res) x [y0 + iy*res, ...); the class
+raster `classes_fine` is label_supersample (default 4) times finer, for straight class edges.
 """
 
 from __future__ import annotations
@@ -519,13 +520,17 @@ class _TerrainBuilder:
             self.H = periodic_noise(n + 1, self.rng, cutoff).astype(np.float64) * (wc.relief_m / 2.0)
         else:
             self.H = np.zeros((n + 1, n + 1))
-        self.C = np.full((n, n), CLASS_INDEX[wc.base_class], dtype=np.uint8)
-        self.V = np.zeros((n, n), dtype=np.uint16)  # feature id per cell (texture variant)
+        # classes live on a raster F times finer than the mesh (straighter class edges in labels)
+        self.F = F = max(1, min(int(wc.label_supersample), 8000 // n))
+        self.Cf = np.full((n * F, n * F), CLASS_INDEX[wc.base_class], dtype=np.uint8)
+        self.Vf = np.zeros((n * F, n * F), dtype=np.uint16)  # feature id (texture variant)
         if wc.patch_class and wc.patch_fraction > 0:
             patch = periodic_noise(n, self.rng, self.res / 12.0)
             thr = np.quantile(patch, 1.0 - wc.patch_fraction)
-            self.C[patch >= thr] = CLASS_INDEX[wc.patch_class]
-            self.V[patch >= thr] = 1
+            if F > 1:
+                patch = cv2.resize(patch, (n * F, n * F), interpolation=cv2.INTER_LINEAR)
+            self.Cf[patch >= thr] = CLASS_INDEX[wc.patch_class]
+            self.Vf[patch >= thr] = 1
 
     # -- helpers -------------------------------------------------------------------------
     def _win(self, bbox: tuple[float, float, float, float], margin: float) -> tuple[slice, slice] | None:
@@ -536,9 +541,44 @@ class _TerrainBuilder:
     def _vwin(win: tuple[slice, slice]) -> tuple[slice, slice]:
         return slice(win[0].start, win[0].stop + 1), slice(win[1].start, win[1].stop + 1)
 
-    def _paint(self, win: tuple[slice, slice], m: np.ndarray, cls: str | int, fid: int) -> None:
-        self.C[win][m] = CLASS_INDEX[cls] if isinstance(cls, str) else cls
-        self.V[win][m] = fid
+    def _paint(self, win: tuple[slice, slice], m: np.ndarray, cls: str | int, fid: int, inside: Any) -> None:
+        """Paint a class over the cells of mask m (window win); cells on the mask's edge are
+        painted per fine subcell with inside(x, y) -> bool evaluated at subcell centres."""
+        c = CLASS_INDEX[cls] if isinstance(cls, str) else int(cls)
+        F = self.F
+        fwin = (slice(win[0].start * F, win[0].stop * F), slice(win[1].start * F, win[1].stop * F))
+        if F == 1:
+            self.Cf[fwin][m] = c
+            self.Vf[fwin][m] = fid
+            return
+        band = ndimage.binary_dilation(m) & ~ndimage.binary_erosion(m, border_value=1)
+        full = np.repeat(np.repeat(m & ~band, F, axis=0), F, axis=1)
+        bi, bj = np.nonzero(band)
+        if len(bi):
+            si, sj = np.meshgrid(np.arange(F), np.arange(F), indexing="ij")
+            fi = (bi[:, None] * F + si.ravel()[None, :]).ravel()
+            fj = (bj[:, None] * F + sj.ravel()[None, :]).ravel()
+            fres = self.res / F
+            x = self.grid.x0 + (win[1].start * F + fj + 0.5) * fres
+            y = self.grid.y0 + (win[0].start * F + fi + 0.5) * fres
+            ins = np.asarray(inside(x, y), dtype=bool)
+            full[fi[ins], fj[ins]] = True
+        self.Cf[fwin][full] = c
+        self.Vf[fwin][full] = fid
+
+    def coarse(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(classes (n,n) uint8 at each cell's centre, variants (n,n) uint16, bad (n,n) uint8: the
+        highest non-landable class of any subcell, 0 if all are landable)."""
+        n, F = self.grid.n, self.F
+        lut = np.arange(256, dtype=np.uint8)
+        lut[list(LANDABLE)] = 0
+        nonland = lut[self.Cf]
+        if F == 1:
+            return self.Cf, self.Vf, nonland
+        classes = self.Cf[F // 2::F, F // 2::F].copy()
+        bad = nonland.reshape(n, F, n, F).max(axis=(1, 3))
+        variants = self.Vf[F // 2::F, F // 2::F].copy()
+        return classes, variants, bad
 
     # -- features ------------------------------------------------------------------------
     def apply(self, f: Any, fid: int) -> None:
@@ -558,7 +598,7 @@ class _TerrainBuilder:
             Hw = self.H[vwin]
             T = ndimage.gaussian_filter(Hw, sigma=4.0 / res, mode="nearest")
             _blend(Hw, T, _cells_to_verts(m), f.blend_m, res)
-            self._paint(win, m, f.cls, fid)
+            self._paint(win, m, f.cls, fid, lambda x, y: _dist_to_polyline(x, y, pts) <= f.width_m / 2)
             return
         if isinstance(f, RampFeature):
             L, W = f.size_m
@@ -580,7 +620,12 @@ class _TerrainBuilder:
             hc = float(Hw[near].mean()) if near.any() else float(Hw.mean())
             T = hc + math.tan(math.radians(f.slope_deg)) * vu
             _blend(Hw, T, _cells_to_verts(m), f.blend_m, res)
-            self._paint(win, m, f.cls, fid)
+
+            def inside(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+                uu, ww = _local_uv(f, x, y)
+                return (np.abs(uu) <= L / 2) & (np.abs(ww) <= W / 2)
+
+            self._paint(win, m, f.cls, fid, inside)
             return
         if isinstance(f, HillFeature):
             r = f.radius_m
@@ -593,7 +638,8 @@ class _TerrainBuilder:
             self.H[self._vwin(win)] += bump
             if f.cls is not None:
                 X, Y = self.grid.cell_xy(win)
-                self._paint(win, np.hypot(X - f.center_m[0], Y - f.center_m[1]) <= 0.8 * r, f.cls, fid)
+                self._paint(win, np.hypot(X - f.center_m[0], Y - f.center_m[1]) <= 0.8 * r, f.cls, fid,
+                            lambda x, y: np.hypot(x - f.center_m[0], y - f.center_m[1]) <= 0.8 * r)
             return
         if isinstance(f, (PadFeature, AreaFeature, WaterFeature, RoughFeature)):
             blend = f.blend_m
@@ -610,13 +656,13 @@ class _TerrainBuilder:
             vm = _cells_to_verts(m)
             if isinstance(f, WaterFeature):
                 _blend(Hw, np.full_like(Hw, Hw[vm].min() + f.level_offset_m), vm, blend, res)
-                self._paint(win, m, WATER, fid)
+                self._paint(win, m, WATER, fid, lambda x, y: _shape_mask(f, x, y))
                 return
             flat = isinstance(f, PadFeature) or getattr(f, "flat", False)
             if flat:
                 offset = getattr(f, "height_offset_m", 0.0)
                 _blend(Hw, np.full_like(Hw, Hw[vm].mean() + offset), vm, blend, res)
-            self._paint(win, m, f.cls, fid)
+            self._paint(win, m, f.cls, fid, lambda x, y: _shape_mask(f, x, y))
             if isinstance(f, RoughFeature):
                 self._roughen(f, win, vwin, m, fid)
             return
@@ -670,8 +716,10 @@ class SimWorld:
     """A built world. Build with `SimWorld.from_scenario(scenario)`; see the module docstring.
 
     Attributes: scenario (the resolved, fixed Scenario), seed, x0/y0/resolution_m/n (grid),
-    heights (n+1, n+1) float64 vertex heights, classes (n, n) uint8, variants (n, n) uint16
-    (terrain feature id per cell), occupancy (n, n) uint8 (class of an object above the cell,
+    heights (n+1, n+1) float64 vertex heights; classes_fine / variants_fine (n*F, n*F) uint8 /
+    uint16 class and terrain feature id on a raster F = label_supersample times finer than the
+    mesh (what labels and class_at use); classes / variants (n, n) at each cell's centre;
+    bad_cells (n, n) uint8 the highest non-landable class in any subcell (0 if none); occupancy (n, n) uint8 (class of an object above the cell,
     0 if none, one cell conservative), objects (list of WorldObject), walkers (list of Walker),
     scene (open3d RaycastingScene with geometry 0 = terrain, 1 = objects).
     """
@@ -692,8 +740,11 @@ class SimWorld:
         self.x0, self.y0, self.resolution_m, self.n = tb.grid.x0, tb.grid.y0, tb.res, tb.grid.n
         self.size_m = self.n * self.resolution_m
         self.heights = tb.H
-        self.classes = tb.C
-        self.variants = tb.V
+        self.label_supersample = tb.F
+        self.label_resolution_m = self.resolution_m / tb.F
+        self.classes_fine = tb.Cf  # (n*F, n*F) uint8 class raster (labels, class_at)
+        self.variants_fine = tb.Vf  # (n*F, n*F) uint16 terrain feature id
+        self.classes, self.variants, self.bad_cells = tb.coarse()
         t1 = time.perf_counter()
 
         # objects
@@ -1001,9 +1052,16 @@ class SimWorld:
         ter = gid == self.TERRAIN_GID
         obj = gid == 1
         geometry[ter] = Geometry.TERRAIN
-        cell = pid[ter] // 2
-        class_id[ter] = self.classes.ravel()[cell]
-        instance[ter] = self.variants.ravel()[cell]
+        if ter.any():
+            # class from the fine raster at the hit point (the mesh cell bounds it)
+            k = np.nonzero(ter)[0]
+            tk = t_m[k]
+            nf = self.classes_fine.shape[0]
+            fx = ((o[k, 0] + d[k, 0] * tk - self.x0) / self.label_resolution_m).astype(np.int64)
+            fy = ((o[k, 1] + d[k, 1] * tk - self.y0) / self.label_resolution_m).astype(np.int64)
+            flat = np.clip(fy, 0, nf - 1) * nf + np.clip(fx, 0, nf - 1)
+            class_id[k] = self.classes_fine.ravel()[flat]
+            instance[k] = self.variants_fine.ravel()[flat]
         if obj.any():
             p = pid[obj]
             geometry[obj] = Geometry.OBJECT
@@ -1044,19 +1102,22 @@ class SimWorld:
 
         Returns (indices of rays whose first hit is the walker, their t (M,), normals (M,3)).
         """
-        xy, yaw = w.pose_at(t_ns)
-        per_ray = xy.ndim > 1
-        if per_ray:
-            z0 = np.nan_to_num(self.height_at(xy[:, 0], xy[:, 1]), nan=-1e9)
-        else:
-            z0 = np.float64(np.nan_to_num(self.height_at(xy[0], xy[1]), nan=-1e9))
-        # cheap cull: distance from the box's bounding sphere centre to each ray
         half = np.array([w.depth_m / 2, w.width_m / 2, w.height_m / 2])
         rad = float(np.linalg.norm(half)) + 0.05
-        c = np.column_stack([xy, z0 + w.height_m / 2]) if per_ray else np.array([xy[0], xy[1], z0 + w.height_m / 2])
-        if shared_origin and not per_ray:
+        t_arr = np.asarray(t_ns, dtype=np.int64)
+        per_ray = t_arr.ndim > 0 and t_arr.size > 1
+        if per_ray:
+            # cull with a sphere around the walker's path during the rays' time span
+            t0, t1 = int(t_arr.min()), int(t_arr.max())
+            xy0, _ = w.pose_at(t0)
+            rad += w.speed_mps * (t1 - t0) * 1e-9
+        else:
+            xy0, yaw0 = w.pose_at(int(t_arr.reshape(-1)[0]) if t_arr.size else 0)
+        z00 = float(np.nan_to_num(self.height_at(xy0[0], xy0[1]), nan=-1e9))
+        c0 = np.array([xy0[0], xy0[1], z00 + w.height_m / 2])
+        if shared_origin:
             # one shared origin (a camera): a cone test on the directions only
-            v0 = (c - o[0]).astype(np.float64)
+            v0 = (c0 - o[0]).astype(np.float64)
             dist = float(np.linalg.norm(v0))
             if dist <= rad:
                 cand = np.arange(len(o))
@@ -1066,25 +1127,29 @@ class SimWorld:
                 dots = d[:, 0] * u[0] + d[:, 1] * u[1] + d[:, 2] * u[2]
                 cand = np.nonzero((dots >= cos_t) & (t_scene > dist - rad))[0]
         else:
-            v = (c - o).astype(np.float32)
+            v = (c0 - o).astype(np.float32)
             proj = np.einsum("ij,ij->i", v, d)
             d2 = np.einsum("ij,ij->i", v, v) - proj * proj
             cand = np.nonzero((d2 <= rad * rad) & (proj > -rad) & (proj - rad < t_scene))[0]
         if len(cand) == 0:
             return cand, np.zeros(0, np.float32), np.zeros((0, 3), np.float32)
+        if per_ray:
+            xy, yw = w.pose_at(t_arr.reshape(-1)[cand])
+            cc = np.column_stack([xy, np.nan_to_num(self.height_at(xy[:, 0], xy[:, 1]), nan=-1e9) + w.height_m / 2])
+        else:
+            cc = np.broadcast_to(c0, (len(cand), 3))
+            yw = np.full(len(cand), float(yaw0))
         oc, dc = o[cand].astype(np.float64), d[cand].astype(np.float64)
-        cc = c[cand] if per_ray else np.broadcast_to(c, (len(cand), 3))
-        yw = yaw[cand] if per_ray else np.full(len(cand), float(yaw))
         cs, sn = np.cos(yw), np.sin(yw)
         ox, oy = oc[:, 0] - cc[:, 0], oc[:, 1] - cc[:, 1]
         lo = np.stack([cs * ox + sn * oy, -sn * ox + cs * oy, oc[:, 2] - cc[:, 2]], axis=1)
         ld = np.stack([cs * dc[:, 0] + sn * dc[:, 1], -sn * dc[:, 0] + cs * dc[:, 1], dc[:, 2]], axis=1)
         with np.errstate(divide="ignore", invalid="ignore"):
             inv = 1.0 / ld
-            t1 = (-half - lo) * inv
-            t2 = (half - lo) * inv
-        tmin = np.nan_to_num(np.minimum(t1, t2), nan=-np.inf)
-        tmax = np.nan_to_num(np.maximum(t1, t2), nan=np.inf)
+            t1_ = (-half - lo) * inv
+            t2_ = (half - lo) * inv
+        tmin = np.nan_to_num(np.minimum(t1_, t2_), nan=-np.inf)
+        tmax = np.nan_to_num(np.maximum(t1_, t2_), nan=np.inf)
         t_enter = tmin.max(axis=1)
         axis = tmin.argmax(axis=1)
         t_exit = tmax.min(axis=1)
@@ -1131,14 +1196,16 @@ class SimWorld:
         return np.where(ok, z, np.nan)
 
     def class_at(self, x_m: Any, y_m: Any) -> np.ndarray:
-        """Terrain class (uint8) of the cell at map points; VOID outside the world or for NaN."""
+        """Terrain class (uint8) at map points from the fine class raster (what the camera
+        labels show); VOID outside the world or for NaN."""
         x, y = self._check_xy(x_m, y_m)
+        nf = self.classes_fine.shape[0]
         with np.errstate(invalid="ignore"):
-            gx = np.floor((x - self.x0) / self.resolution_m)
-            gy = np.floor((y - self.y0) / self.resolution_m)
-        ok = (gx >= 0) & (gx < self.n) & (gy >= 0) & (gy < self.n)
+            gx = np.floor((x - self.x0) / self.label_resolution_m)
+            gy = np.floor((y - self.y0) / self.label_resolution_m)
+        ok = (gx >= 0) & (gx < nf) & (gy >= 0) & (gy < nf)
         out = np.zeros(x.shape, dtype=np.uint8)
-        out[ok] = self.classes[gy[ok].astype(np.int64), gx[ok].astype(np.int64)]
+        out[ok] = self.classes_fine[gy[ok].astype(np.int64), gx[ok].astype(np.int64)]
         return out
 
     def surface_at(self, x_m: Any, y_m: Any, t_ns: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -1219,8 +1286,8 @@ class SimWorld:
             touch = np.hypot(ddx, ddy) < rc
             jcc, icc = np.clip(jc, 0, self.n - 1), np.clip(ic, 0, self.n - 1)
             occ = np.where(touch, self.occupancy[icc, jcc], 0)
-            cls = self.classes[icc, jcc]
-            nonland = touch & ~np.isin(cls, list(LANDABLE))
+            cls = self.bad_cells[icc, jcc]  # non-landable class in any subcell, 0 if none
+            nonland = touch & (cls > 0)
             obstructed = occ.max(axis=1)
             blocked = obstructed > 0
             for wxy, wr in walkers:
@@ -1342,7 +1409,7 @@ class SimWorld:
 
     def summary(self) -> dict[str, Any]:
         """Counts for logs and metadata."""
-        counts = np.bincount(self.classes.ravel(), minlength=len(CLASS_NAMES))
+        counts = np.bincount(self.classes_fine.ravel(), minlength=len(CLASS_NAMES))
         return {
             "name": self.scenario.name,
             "seed": self.seed,
@@ -1352,5 +1419,6 @@ class SimWorld:
             "object_triangles": int(len(self._obj_tris)),
             "objects": len(self.objects),
             "walkers": len(self.walkers),
-            "terrain_class_fraction": {CLASS_NAMES[i]: float(c) / self.classes.size for i, c in enumerate(counts) if c},
+            "terrain_class_fraction": {CLASS_NAMES[i]: float(c) / self.classes_fine.size
+                                       for i, c in enumerate(counts) if c},
         }

@@ -258,3 +258,35 @@ def test_every_shipped_scenario_builds_with_a_safe_site_unless_meant_not_to(name
     else:
         assert best is not None and best[2] >= 4.0, f"{name}: no safe area in the search disk"
         assert w.is_safe_landing(best[0], best[1])[0]
+
+
+def test_class_edges_follow_the_feature_shape_to_a_few_cm():
+    """A pad rotated 17 deg: points 10 cm inside / outside its edges get the right class."""
+
+    def build(supersample: int) -> SimWorld:
+        return SimWorld(parse_scenario({
+            "world": {"size_m": 30.0, "relief_m": 0.0, "patch_fraction": 0.0, "label_supersample": supersample},
+            "features": [{"type": "pad", "center_m": [0.3, -0.2], "size_m": [10.0, 6.0], "yaw_deg": 17.0}],
+        }))
+
+    c, s = math.cos(math.radians(17.0)), math.sin(math.radians(17.0))
+    t = np.linspace(-0.45, 0.45, 200)
+    pts_in, pts_out = [], []
+    for (u0, v0, du, dv, half) in ((5.0, 0.0, 0.0, 1.0, 3.0), (0.0, 3.0, 1.0, 0.0, 5.0)):
+        for sign in (1.0, -1.0):
+            for off, bucket in ((-0.1, pts_in), (0.1, pts_out)):
+                u = sign * (u0 + off * (du == 0)) + du * t * 2 * half
+                v = sign * (v0 + off * (dv == 0)) + dv * t * 2 * half
+                bucket.append(np.stack([0.3 + c * u - s * v, -0.2 + s * u + c * v], axis=1))
+    pin, pout = np.concatenate(pts_in), np.concatenate(pts_out)
+    fine = build(4)
+    assert fine.label_resolution_m <= 0.0625 + 1e-9
+    wrong_in = (fine.class_at(pin[:, 0], pin[:, 1]) != PAVED).sum()
+    wrong_out = (fine.class_at(pout[:, 0], pout[:, 1]) == PAVED).sum()
+    assert wrong_in == 0 and wrong_out == 0, f"{wrong_in} inside and {wrong_out} outside points misclassified"
+    coarse = build(1)
+    wrong_coarse = (coarse.class_at(pin[:, 0], pin[:, 1]) != PAVED).sum() + (
+        coarse.class_at(pout[:, 0], pout[:, 1]) == PAVED).sum()
+    assert wrong_coarse > 0, "the check cannot tell a 0.25 m raster from a fine one"
+    # and the pad itself is a safe site
+    assert fine.is_safe_landing(0.3, -0.2)[0]
