@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
-EXTRAS ?= vision,compute,sim,train,record,dev
+EXTRAS ?= vision,compute,sim,train,record,certs,dev
 TORCH  ?= torch==2.13.0
 
 .PHONY: demo test setup bench lint clean

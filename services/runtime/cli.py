@@ -37,6 +37,10 @@ TOOLS: dict[str, tuple[str, str]] = {
     "ground": ("services.ground.server:main", "the ground-station web dashboard"),
     "status": ("services.ground.status:main", "a terminal status view of every service"),
     "demo": ("tools.demo:main", "the closed-loop demo on one machine"),
+    "certs": ("tools.certs:main", "make a CA and per-host TLS certificates"),
+    "record": ("tools.record:record_main", "record key expressions to MCAP"),
+    "replay": ("tools.record:replay_main", "replay an MCAP recording into the bus"),
+    "eval-tracker": ("tools.eval_tracker:main", "tracker success/precision against baselines"),
 }
 
 HINTS = {
