@@ -886,7 +886,7 @@ class SimWorld:
         sx0, sy0 = self.scenario.start.x_m, self.scenario.start.y_m
         clear = self.scenario.world.clear_start_radius_m
         placed = 0
-        for _ in range(f.count * 30 + 10):
+        for _ in range(f.count * 10 + 50):
             if placed >= f.count:
                 break
             x, y = rng.uniform(xmin, xmax), rng.uniform(ymin, ymax)
@@ -901,8 +901,10 @@ class SimWorld:
             cl = self.class_at(xs, ys)
             if (cl == VOID).any() or any(int(c) in avoid for c in cl):
                 continue
-            if any(math.hypot(x - px, y - py) < radius + pr + f.min_spacing_m for px, py, pr in self._placed):
-                continue
+            if self._placed:
+                pl = np.asarray(self._placed)
+                if (np.hypot(pl[:, 0] - x, pl[:, 1] - y) < radius + pl[:, 2] + f.min_spacing_m).any():
+                    continue
             self._add_object(self._scatter_feature(f.object, x, y, radius, params), rng)
             placed += 1
         if placed < f.count:

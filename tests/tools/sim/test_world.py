@@ -248,16 +248,14 @@ def test_adversarial_worlds(name, bad_xy, bad_class, reason, good_xy):
     assert int(w.class_at(*good_xy)) in LANDABLE
 
 
-@pytest.mark.parametrize("name", available_scenarios())
-def test_every_shipped_scenario_builds_with_a_safe_site_unless_meant_not_to(name):
+@pytest.mark.parametrize("name", [n for n in available_scenarios() if n != "no_safe_site"])
+def test_every_shipped_scenario_builds_with_a_safe_site(name):
+    """(no_safe_site has its own test above.)"""
     w = SimWorld(load_scenario(name))
     sm = w.safe_map(resolution_m=1.0, search_only=True)
     best = sm.largest_area_center()
-    if name == "no_safe_site":
-        assert best is None, f"no_safe_site has a safe area at {best}"
-    else:
-        assert best is not None and best[2] >= 4.0, f"{name}: no safe area in the search disk"
-        assert w.is_safe_landing(best[0], best[1])[0]
+    assert best is not None and best[2] >= 4.0, f"{name}: no safe area in the search disk"
+    assert w.is_safe_landing(best[0], best[1])[0]
 
 
 def test_class_edges_follow_the_feature_shape_to_a_few_cm():
