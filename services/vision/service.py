@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -45,9 +46,12 @@ class SegmentationConfig(StrictModel):
 
 class TrackerSettings(StrictModel):
     enabled: bool = True
-    model_dir: str = str(MODELS)
+    template_model: str = str(MODELS / "siammask_template.onnx")
+    search_model: str = str(MODELS / "siammask_search.onnx")
     providers: list[str] = Field(default_factory=lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
-    intra_op_threads: int = Field(0, ge=0, le=64)
+    intra_op_threads: int = Field(1, ge=0, le=64)
+    # any other TrackerConfig field (lost_score, lost_frames, reacq_*...), checked at start
+    options: dict[str, Any] = Field(default_factory=dict)
 
 
 class PreviewConfig(StrictModel):
@@ -71,6 +75,24 @@ def candidate_message(c: Candidate) -> msg.Candidate:
                          centroid_px=np.asarray(c.centroid_px, float), bbox_xywh=np.asarray(c.bbox_xywh, np.int32),
                          rect=msg.RotatedRect(float(cx), float(cy), float(w), float(h), float(ang)),
                          compactness=float(c.compactness), score=float(c.score))
+
+
+def track_message(res, frame: Frame, request_id: int) -> msg.Track:
+    """A tracker result as `vision/track`; boxes only while TRACKING."""
+    tracking = res.state == "TRACKING"
+    rect = None
+    if tracking and res.rotated_rect is not None:
+        (cx, cy), (w, h), ang = res.rotated_rect
+        rect = msg.RotatedRect(float(cx), float(cy), float(w), float(h), float(ang))
+
+    def arr(v, dtype=float):
+        return None if v is None or not tracking else np.asarray(v, dtype)
+
+    return msg.Track(stamp_ns=frame.stamp_ns, seq=frame.seq, request_id=request_id,
+                     state=res.state if res.state in msg.TRACK_STATES else "LOST", score=float(res.score),
+                     rect=rect, bbox_xywh=arr(res.bbox_xywh), outline_px=arr(res.polygon_px, np.float32),
+                     offset_px=arr(res.offset_px), offset_m=arr(res.offset_m), reacquired=bool(res.reacquired),
+                     width=frame.info.width, height=frame.info.height)
 
 
 def overlay(frame_rgb: np.ndarray, labels: np.ndarray, width: int, cands: list[Candidate] = (),
@@ -131,12 +153,13 @@ class VisionService(Service):
     def _make_tracker(self, tc: TrackerSettings):
         if not tc.enabled:
             return None
-        try:
-            from .tracker import load_tracker
-        except ImportError as e:
-            log.warning("tracking disabled: tracker module not available (%s)", e)
-            return None
-        return load_tracker(Path(tc.model_dir), providers=tc.providers, intra_op_threads=tc.intra_op_threads)
+        from .tracker import SiamTracker, TrackerConfig
+
+        # a missing or mismatched pair of models stops start-up with the tracker's message
+        cfg = TrackerConfig.from_dict({"template_model": tc.template_model, "search_model": tc.search_model,
+                                       "providers": list(tc.providers), "intra_op_threads": tc.intra_op_threads,
+                                       **tc.options})
+        return SiamTracker.from_config(cfg)
 
     def altitude_m(self) -> float | None:
         max_age = int(self.config.altitude_max_age_s * 1e9)
@@ -220,18 +243,24 @@ class VisionService(Service):
 
     def _track(self, frame: Frame) -> None:
         req = self.track_request
+        alt = self.altitude_m()
+        K = frame.info.K
         if not self._initialised:
             box = self._request_box(req)
             if box is None:
                 self.stats.drop("track_request_unknown_target", f"request {req.request_id}")
                 self.track_request = None
                 return
-            self.tracker.init(frame.image_rgb, box)
+            cls = next((c.class_index for c in self._cand_objs if c.id == req.candidate_id), None)
+            res = self.tracker.init(frame.image_rgb, box, class_index=cls, altitude_m=alt, K=K)
             self._initialised = True
-        res = self.tracker.track(frame.image_rgb, candidates=self._cand_objs)
-        self.last_track = self.tracker.to_message(res, frame, req.request_id, self.altitude_m())
+        else:
+            res = self.tracker.track(frame.image_rgb, candidates=self._cand_objs, K=K, altitude_m=alt)
+        self.last_track = track_message(res, frame, req.request_id)
         self.pub_track.put(self.last_track)
         self.stats.count("tracks")
+        if res.reacquired:
+            log.info("target re-acquired (candidate %s)", res.candidate_id)
 
     def _preview(self, frame: Frame, labels: np.ndarray) -> None:
         pc = self.config.preview

@@ -119,3 +119,72 @@ def test_missing_or_mismatched_model_stops_start(tmp_path, router_endpoint, subp
                            env=subprocess_env, capture_output=True, text=True, timeout=60)
         assert r.returncode == 1, r.stderr[-2000:]
         assert needle in r.stderr, r.stderr[-2000:]
+
+
+def test_track_request_follows_the_area_and_reports_lost(tmp_path, client_settings):
+    """Tracking through the service (correlation backend: the logic, not the learned model)."""
+    from shared_schema.keys import FLIGHT_TRACK_REQUEST, VISION_TRACK
+
+    model = bright_is_paved_model(tmp_path / "toy.onnx", H, W)
+    cfg = VisionConfig(vehicle_id="v2", zenoh=client_settings,
+                       segmentation={"model": str(model), "intra_op_threads": 1, "min_area_px": 50,
+                                     "rate_hz_while_tracking": 5.0},
+                       tracker={"options": {"backend": "correlation", "lost_frames": 3}}, preview={"rate_hz": 0.0})
+    svc = VisionService(cfg)
+    th = threading.Thread(target=svc.run, daemon=True)
+    th.start()
+    keys = Keys("v2")
+    rng = np.random.default_rng(0)
+    texture = rng.integers(150, 255, (24, 24, 3), dtype=np.uint8)  # a textured pad, so correlation has something to hold
+
+    def frame(seq, x0, y0, present=True):
+        img = np.full((H, W, 3), (40, 90, 40), np.uint8)
+        img += rng.integers(0, 20, img.shape, dtype=np.uint8)
+        if present:
+            img[y0:y0 + 24, x0:x0 + 24] = texture
+        return m.CameraImage(stamp_ns=10_000_000 * seq, seq=seq, encoding="rgb8", data=img, jpeg=None,
+                             info=m.CameraInfo(W, H, K, np.zeros(5)))
+
+    try:
+        with open_session(client_settings) as s:
+            bus = Bus(s, keys)
+            cands, tracks = Fifo(), Fifo(1000)
+            bus.subscribe(VISION_CANDIDATES, cands.put)
+            bus.subscribe(VISION_TRACK, tracks.put)
+            pub, req = bus.publisher(CAMERA_IMAGE), bus.publisher(FLIGHT_TRACK_REQUEST)
+            c = None
+            deadline = time.monotonic() + 20
+            while c is None and time.monotonic() < deadline:
+                pub.put(frame(1, 30, 30))
+                c = cands.take(0.5)
+            assert c is not None, "service never answered"
+            pad = next(x for x in c.candidates if x.class_id == PAVED)
+            req.put(m.TrackRequest(stamp_ns=1, request_id=7, source="test", candidates_seq=c.seq, candidate_id=pad.id,
+                                   bbox_xywh=None))
+            time.sleep(0.3)
+            errs = []
+            for k in range(2, 30):  # the pad moves 1 px right and down per frame
+                x0 = y0 = 30 + k
+                pub.put(frame(k, x0, y0))
+                t = tracks.take(2.0)
+                assert t is not None, f"no track for frame {k}"
+                assert t.request_id == 7 and t.state == "TRACKING", (k, t.state)
+                cx, cy = x0 + 12, y0 + 12
+                expect = np.array([cx - K[0, 2], cy - K[1, 2]])
+                errs.append(np.linalg.norm(t.offset_px - expect))
+                time.sleep(0.02)
+            assert max(errs) <= 3.0, f"servo offset off by up to {max(errs):.1f} px"
+            states = []
+            for k in range(30, 40):  # the pad is gone
+                pub.put(frame(k, 0, 0, present=False))
+                t = tracks.take(2.0)
+                states.append(t.state)
+                if t.state == "LOST":
+                    assert t.bbox_xywh is None and t.offset_px is None, "a LOST track carries a box"
+                time.sleep(0.02)
+            assert "LOST" in states[:6], f"not LOST within 6 frames: {states}"
+            lost = [i for i, st in enumerate(states) if st == "LOST"]
+            assert all(st == "LOST" for st in states[lost[0]:]), states
+    finally:
+        svc.request_stop()
+        th.join(timeout=5)
