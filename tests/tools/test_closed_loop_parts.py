@@ -1,0 +1,50 @@
+"""Pieces of the closed-loop trial that need no processes: ground-truth area centre, config files, report."""
+
+import numpy as np
+
+from services.runtime.config import load_config
+from tools.closed_loop import TrialOptions, _area_centre, write_configs
+from tools.eval_landing import report, suite
+from tools.sim.world import SafeMap
+
+
+def test_area_centre_is_the_interior_of_the_touched_area():
+    safe = np.zeros((40, 40), bool)
+    safe[5:15, 5:25] = True  # 10 x 20 cells at 0.5 m: centre near (7.5, 5.0) m
+    safe[30:35, 30:35] = True
+    sm = SafeMap(safe, np.zeros_like(safe, np.uint8), 0.0, 0.0, 0.5, 1.0)
+    cx, cy = _area_centre(sm, 3.0, 3.0)  # inside the big area
+    assert abs(cx - 7.5) <= 0.5 and abs(cy - 5.0) <= 0.5, (cx, cy)
+    cx, cy = _area_centre(sm, 17.0, 17.0)  # outside both: the nearest, the small one
+    assert abs(cx - 16.25) <= 0.5 and abs(cy - 16.25) <= 0.5, (cx, cy)
+
+
+def test_trial_configs_load_with_each_service_class(tmp_path):
+    from services.flight.service import FlightConfig
+    from services.mapping.service import MappingConfig
+    from services.vision.service import VisionConfig
+    from tools.sim.runner import SimConfig
+
+    files = write_configs(tmp_path, TrialOptions(scenario="default", seed=3), "tcp/127.0.0.1:7999", 14600)
+    for name, cls in (("sim", SimConfig), ("vision", VisionConfig), ("mapping", MappingConfig), ("flight", FlightConfig)):
+        cfg = load_config(files[name], cls)
+        assert cfg.zenoh.connect == ["tcp/127.0.0.1:7999"], name
+    assert "udpin://0.0.0.0:14600" in files["flight"].read_text()
+
+
+def test_suite_mixes_random_adversarial_and_wind():
+    s = suite(30)
+    names = [o.scenario for o in s]
+    assert names.count("random") == 10 and "no_safe_site" in names and "sloped_ramp" in names
+    assert len({(o.scenario, o.seed) for o in s}) == 30
+    assert any(o.gust_std_mps > 0 for o in s)
+
+
+def test_report_computes_table2_figures():
+    base = dict(scenario="x", seed=1, phase_durations_s={"FINAL": 10.0}, aborts=0, duration_s=100.0,
+                dist_to_area_centre_m=1.0, any_safe_site_exists=True)
+    rs = [dict(base, outcome="landed", touchdown_safe=True, dist_to_chosen_m=d) for d in (0.01, 0.03)]
+    rs.append(dict(base, outcome="timeout", touchdown_safe=None, dist_to_chosen_m=None, any_safe_site_exists=False))
+    text = report(rs)
+    assert "mean 0.020 m, variance 0.0001" in text, text
+    assert "on safe ground: 2 of 2" in text and "not landed: 1" in text

@@ -1,0 +1,355 @@
+"""One closed-loop landing trial on this machine, as the real system runs.
+
+An in-process Zenoh router, then the simulator, vision, mapping and flight as their own
+processes (the same `lars` commands systemd runs), configured through files in the trial's
+output folder. The trial watches the bus (never steering it), and ends when the vehicle is
+disarmed on the ground, the mission gives up, or the time limit passes. Its result compares the
+touchdown (simulator truth) with the site the mission chose and with the ground truth.
+
+Used by `make demo` (tools/demo.py) and by the 30-trial evaluation (tools/eval_landing.py).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.runtime import LivelinessWatcher, ZenohSettings, open_session
+from services.runtime.config import dump_toml
+from shared_schema import Keys, decode_as
+from shared_schema import messages as msg
+from shared_schema.keys import (FLIGHT_STATE, MAPPING_MAP, MAPPING_SITES, SIM_TOUCHDOWN, SIM_TRUTH, VISION_CANDIDATES,
+                                VISION_TRACK)
+
+log = logging.getLogger(__name__)
+
+SERVICES = ("sim", "vision", "mapping", "flight")
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class TrialOptions:
+    scenario: str = "default"
+    seed: int | None = None
+    vehicle_id: str = "uav1"
+    timeout_s: float = 420.0
+    wind_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gust_std_mps: float = 0.0
+    mission: dict[str, Any] = field(default_factory=dict)  # overrides of the demo mission
+    vision: dict[str, Any] = field(default_factory=dict)  # overrides of the vision config tables
+    mapping: dict[str, Any] = field(default_factory=dict)
+    print_phases: bool = True
+
+
+# A mission for the simulator's worlds: search from 30 m (the camera then sees ~41 x 24 m),
+# map from 10 m, where the 32-beam LiDAR gives a dense patch under the vehicle.
+DEMO_MISSION: dict[str, Any] = {
+    "takeoff_alt_m": 5.0, "search_alt_m": 30.0, "map_alt_m": 10.0, "map_min_alt_m": 8.0,
+    "camera_hfov_deg": 69.0, "search_extent_m": 70.0, "search_leg_m": 25.0,
+}
+
+
+@dataclass
+class TrialResult:
+    scenario: str
+    seed: int | None
+    outcome: str  # landed | no_touchdown | timeout | failed
+    final_phase: str | None
+    phases: list[tuple[float, str, str]]  # (t since start s, phase, reason)
+    phase_durations_s: dict[str, float]
+    chosen_site_map: list[float] | None  # mission frame (LIO map)
+    chosen_site_world: list[float] | None
+    touchdown_world: list[float] | None
+    touchdown_vertical_speed_mps: float | None
+    touchdown_tilt_deg: float | None
+    touchdown_safe: bool | None
+    touchdown_reason: str | None
+    dist_to_chosen_m: float | None
+    dist_to_area_centre_m: float | None
+    area_centre_world: list[float] | None
+    any_safe_site_exists: bool
+    aborts: int
+    duration_s: float
+    drops: dict[str, dict[str, int]]
+    out_dir: str
+
+    def summary(self) -> str:
+        if self.outcome != "landed":
+            return f"{self.scenario} seed {self.seed}: {self.outcome} in phase {self.final_phase} after {self.duration_s:.0f} s"
+        return (f"{self.scenario} seed {self.seed}: landed {'SAFE' if self.touchdown_safe else 'UNSAFE'} "
+                f"({self.touchdown_reason}); {self.dist_to_chosen_m:.3f} m from the chosen site, "
+                f"{self.dist_to_area_centre_m:.2f} m from the safe area's centre; {self.duration_s:.0f} s")
+
+
+class _Watch:
+    """Everything the trial records from the bus (callbacks only append)."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.states: list[tuple[float, msg.FlightState]] = []
+        self.truth: list[np.ndarray] = []
+        self.touchdowns: list[msg.SimTouchdown] = []
+        self.sites: msg.LandingSites | None = None
+        self.snapshot: msg.MapSnapshot | None = None
+        self.candidates = 0
+        self.tracks = 0
+
+
+def _sub(session, key: str, cls, fn):
+    def cb(sample):
+        try:
+            fn(decode_as(cls, sample.payload.to_bytes()))
+        except Exception:  # the observer must never break on one bad sample
+            pass
+
+    return session.declare_subscriber(key, cb)
+
+
+def _area_centre(safemap, x: float, y: float) -> tuple[float, float] | None:
+    """Most interior point of the connected safe area containing (x, y), or of the nearest one."""
+    from scipy import ndimage
+
+    lab, n = ndimage.label(safemap.safe)
+    if n == 0:
+        return None
+    r = safemap.resolution_m
+    ix, iy = int((x - safemap.x0) // r), int((y - safemap.y0) // r)
+    ny, nx = lab.shape
+    k = lab[iy, ix] if 0 <= iy < ny and 0 <= ix < nx else 0
+    if k == 0:  # not inside a safe area: the nearest one
+        _, (iy2, ix2) = ndimage.distance_transform_edt(lab == 0, return_indices=True)
+        k = lab[iy2[min(max(iy, 0), ny - 1), min(max(ix, 0), nx - 1)], ix2[min(max(iy, 0), ny - 1), min(max(ix, 0), nx - 1)]]
+    comp = lab == k
+    dist = ndimage.distance_transform_edt(np.pad(comp, 1))[1:-1, 1:-1]
+    # the most interior cells (a ridge for elongated areas): the one nearest the area's centroid
+    iy_all, ix_all = np.nonzero(dist >= dist.max() - 0.5)
+    cy_, cx_ = np.argwhere(comp).mean(axis=0)
+    j = int(np.argmin((iy_all - cy_) ** 2 + (ix_all - cx_) ** 2))
+    xs, ys = safemap.centers()
+    return float(xs[ix_all[j]]), float(ys[iy_all[j]])
+
+
+def write_configs(out: Path, opts: TrialOptions, endpoint: str, mav_port: int) -> dict[str, Path]:
+    cfgdir = out / "config"
+    cfgdir.mkdir(parents=True, exist_ok=True)
+    calib = cfgdir / "calibration.toml"
+    from tools.sim.runner import calibration_for
+    from tools.sim.scenario import load_scenario
+
+    scn = load_scenario(opts.scenario, seed=opts.seed)
+    calib.write_text(dump_toml(calibration_for(scn).model_dump(mode="json")))
+    common = {"vehicle_id": opts.vehicle_id, "zenoh": {"connect": [endpoint]}}
+    files = {}
+    sim = dict(common, scenario=opts.scenario, mavlink_port=mav_port,
+               vehicle={"wind_mps": list(opts.wind_mps), "gust_std_mps": opts.gust_std_mps})
+    if opts.seed is not None:
+        sim["seed"] = opts.seed
+    vision = dict(common, **{"segmentation": {"intra_op_threads": 1}, "tracker": {"intra_op_threads": 1}})
+    for k, v in opts.vision.items():
+        vision[k] = {**vision.get(k, {}), **v} if isinstance(v, dict) else v
+    mapping = dict(common, calibration=str(calib))
+    for k, v in opts.mapping.items():
+        mapping[k] = {**mapping.get(k, {}), **v} if isinstance(v, dict) else v
+    flight = dict(common, mission={**DEMO_MISSION, **opts.mission},
+                  vehicle={"connection_url": f"udpin://0.0.0.0:{mav_port}"})
+    for name, data in (("sim", sim), ("vision", vision), ("mapping", mapping), ("flight", flight)):
+        files[name] = cfgdir / f"{name}.toml"
+        files[name].write_text(dump_toml(data))
+    return files
+
+
+def run_trial(out: str | Path, opts: TrialOptions) -> TrialResult:
+    out = Path(out)
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    keys = Keys(opts.vehicle_id)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    mav_port = free_port(socket.SOCK_DGRAM)
+    files = write_configs(out, opts, endpoint, mav_port)
+    router = open_session(ZenohSettings(mode="router", connect=[], listen=[endpoint]))
+    w = _Watch()
+    procs: dict[str, subprocess.Popen] = {}
+    logs = []
+    t0 = time.monotonic()
+    final_phase = None
+    health: dict[str, msg.Health] = {}
+    try:
+        subs = [
+            _sub(router, keys.topic(FLIGHT_STATE), msg.FlightState, lambda m: w.states.append((time.monotonic() - t0, m))),
+            _sub(router, keys.topic(SIM_TRUTH), msg.SimTruth, lambda m: w.truth.append(np.asarray(m.position_m))),
+            _sub(router, keys.topic(SIM_TOUCHDOWN), msg.SimTouchdown, w.touchdowns.append),
+            _sub(router, keys.topic(MAPPING_SITES), msg.LandingSites, lambda m: setattr(w, "sites", m)),
+            _sub(router, keys.topic(MAPPING_MAP), msg.MapSnapshot, lambda m: setattr(w, "snapshot", m)),
+            _sub(router, keys.topic(VISION_CANDIDATES), msg.Candidates, lambda m: setattr(w, "candidates", w.candidates + 1)),
+            _sub(router, keys.topic(VISION_TRACK), msg.Track, lambda m: setattr(w, "tracks", w.tracks + 1)),
+            _sub(router, keys.health("*"), msg.Health, lambda m: health.__setitem__(m.service, m)),
+        ]
+        watcher = LivelinessWatcher(router, keys)
+        env = dict(os.environ)
+        for name in SERVICES:
+            if name == "sim":
+                cmd = ["sim", "--config", str(files["sim"]), "--scenario", opts.scenario]
+            else:
+                cmd = ["run", name, "--config", str(files[name]), "--write-config", str(out / "config")]
+            f = open(out / "logs" / f"{name}.log", "w")  # noqa: SIM115 - closed below
+            logs.append(f)
+            procs[name] = subprocess.Popen([sys.executable, "-m", "services.runtime.cli", *cmd], env=env,
+                                           stdout=f, stderr=subprocess.STDOUT)
+        printed = 0
+        outcome = "timeout"
+        while time.monotonic() - t0 < opts.timeout_s:
+            time.sleep(0.2)
+            for t, s in w.states[printed:]:
+                if opts.print_phases and (printed == 0 or s.phase != w.states[printed - 1][1].phase):
+                    log.info("[%6.1f s] phase %-9s %s", t, s.phase, s.reason)
+                printed += 1
+            final_phase = w.states[-1][1].phase if w.states else None
+            dead = [n for n, p in procs.items() if p.poll() is not None]
+            if dead:
+                outcome = "failed"
+                log.error("process(es) exited: %s (see %s)", ", ".join(dead), out / "logs")
+                break
+            if final_phase == "DISARMED":
+                outcome = "landed" if w.touchdowns else "no_touchdown"
+                break
+            if final_phase == "FAILED":
+                outcome = "failed"
+                break
+            if final_phase == "LANDED" and w.touchdowns and time.monotonic() - t0 > 5:
+                continue
+        duration = time.monotonic() - t0
+        watcher.close()
+        for s in subs:
+            s.undeclare()
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs.values():
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for f in logs:
+            f.close()
+        router.close()
+    res = _result(out, opts, w, outcome, final_phase, duration, health)
+    (out / "result.json").write_text(json.dumps(asdict(res), indent=2))
+    try:
+        _picture(out, opts, w, res)
+    except Exception as e:  # the picture is a convenience; the result stands without it
+        log.warning("top-down picture failed: %s", e)
+    return res
+
+
+def _world(opts: TrialOptions):
+    from tools.sim.scenario import load_scenario
+    from tools.sim.world import SimWorld
+
+    scn = load_scenario(opts.scenario, seed=opts.seed).resolved()
+    return scn, SimWorld.from_scenario(scn)
+
+
+def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase, duration: float,
+            health: dict[str, msg.Health]) -> TrialResult:
+    scn, world = _world(opts)
+    safemap = world.safe_map(0.5, search_only=False)
+    phases = []
+    for t, s in w.states:
+        if not phases or phases[-1][1] != s.phase:
+            phases.append((round(t, 2), s.phase, s.reason))
+    durations: dict[str, float] = {}
+    for (ta, pa, _), (tb, _, _) in zip(phases, phases[1:] + [(round(duration, 2), "", "")]):
+        durations[pa] = durations.get(pa, 0.0) + (tb - ta)
+    aborts = sum(1 for _, p, _ in phases if p == "ABORTED")
+    # the site of the last FINAL: the mission's target there (LIO map frame, origin at the start pose)
+    target = None
+    for _, s in w.states:
+        if s.phase == "FINAL" and s.target_m is not None:
+            target = np.asarray(s.target_m, float)
+    yaw0 = math.radians(scn.start.yaw_deg)
+    c, sn = math.cos(yaw0), math.sin(yaw0)
+
+    def to_world(p):
+        z0 = float(world.height_at(scn.start.x_m, scn.start.y_m)) + 0.15
+        return np.array([scn.start.x_m + c * p[0] - sn * p[1], scn.start.y_m + sn * p[0] + c * p[1], z0 + p[2]])
+
+    chosen_w = to_world(target) if target is not None else None
+    td = w.touchdowns[-1] if w.touchdowns else None
+    td_xy = np.asarray(td.position_m, float) if td is not None else None
+    centre = _area_centre(safemap, float(td_xy[0]), float(td_xy[1])) if td is not None else None
+    drops = {k: dict(h.drops) for k, h in health.items()}
+    return TrialResult(
+        scenario=opts.scenario, seed=opts.seed, outcome=outcome, final_phase=final_phase, phases=phases,
+        phase_durations_s={k: round(v, 2) for k, v in durations.items()},
+        chosen_site_map=None if target is None else target.round(3).tolist(),
+        chosen_site_world=None if chosen_w is None else chosen_w.round(3).tolist(),
+        touchdown_world=None if td is None else td_xy.round(3).tolist(),
+        touchdown_vertical_speed_mps=None if td is None else float(td.vertical_speed_mps),
+        touchdown_tilt_deg=None if td is None else math.degrees(td.tilt_rad),
+        touchdown_safe=None if td is None else bool(td.safe), touchdown_reason=None if td is None else td.reason,
+        dist_to_chosen_m=None if td is None or chosen_w is None else float(np.hypot(*(td_xy[:2] - chosen_w[:2]))),
+        dist_to_area_centre_m=None if centre is None else float(np.hypot(td_xy[0] - centre[0], td_xy[1] - centre[1])),
+        area_centre_world=None if centre is None else [round(centre[0], 3), round(centre[1], 3)],
+        any_safe_site_exists=bool(safemap.safe.any()), aborts=aborts, duration_s=round(duration, 1), drops=drops,
+        out_dir=str(out))
+
+
+def _picture(out: Path, opts: TrialOptions, w: _Watch, res: TrialResult, px_per_m: float = 4.0, half_m: float = 60.0) -> None:
+    """Top-down picture: terrain classes, the semantic map, trajectory, sites, touchdown."""
+    import cv2
+
+    from shared_schema.classes import CLASSES
+
+    scn, world = _world(opts)
+    n = int(2 * half_m * px_per_m)
+    cx, cy = scn.start.x_m, scn.start.y_m
+    xs = cx - half_m + (np.arange(n) + 0.5) / px_per_m
+    ys = cy + half_m - (np.arange(n) + 0.5) / px_per_m
+    X, Y = np.meshgrid(xs, ys)
+    _, cls = world.surface_at(X, Y)
+    pal = np.array([c.rgb for c in CLASSES], np.uint8)
+    img = (pal[np.asarray(cls, np.int64)] * 0.6).astype(np.uint8)
+
+    def px(x, y):
+        return int(round((x - cx + half_m) * px_per_m)), int(round((cy + half_m - y) * px_per_m))
+
+    if w.snapshot is not None:  # the semantic map, in the world frame (start at the origin, yaw as scenario)
+        yaw0 = math.radians(scn.start.yaw_deg)
+        P = np.asarray(w.snapshot.points, float)
+        wx = cx + math.cos(yaw0) * P[:, 0] - math.sin(yaw0) * P[:, 1]
+        wy = cy + math.sin(yaw0) * P[:, 0] + math.cos(yaw0) * P[:, 1]
+        for x, y, lab in zip(wx[::3], wy[::3], w.snapshot.labels[::3]):
+            u, v = px(x, y)
+            if 0 <= u < n and 0 <= v < n:
+                img[v, u] = pal[int(lab)]
+    if w.truth:
+        pts = np.array([px(p[0], p[1]) for p in w.truth[::5]], np.int32)
+        cv2.polylines(img, [pts.reshape(-1, 1, 2)], False, (255, 255, 255), 1)
+    if res.area_centre_world:
+        cv2.drawMarker(img, px(*res.area_centre_world), (0, 255, 255), cv2.MARKER_CROSS, 14, 2)
+    if res.chosen_site_world:
+        cv2.circle(img, px(*res.chosen_site_world[:2]), int(1.2 * px_per_m), (0, 160, 255), 2)
+    if res.touchdown_world:
+        cv2.drawMarker(img, px(*res.touchdown_world[:2]), (255, 0, 0) if not res.touchdown_safe else (0, 255, 0),
+                       cv2.MARKER_TILTED_CROSS, 12, 2)
+    cv2.putText(img, f"{res.scenario} seed {res.seed}: {res.outcome}", (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                (255, 255, 255), 1)
+    cv2.imwrite(str(out / "topdown.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))

@@ -1,0 +1,101 @@
+"""Closed-loop landing evaluation over randomized and adversarial scenarios (the paper's Table 2).
+
+    python -m tools.eval_landing --trials 30 [--out out/eval_landing] [--json results.json]
+
+Trials cycle through a suite: randomized worlds by seed, the adversarial scenarios (pad beside
+trees, flat water beside paved ground, sloped paved ramp, rough paved, no safe site at all), and
+wind gusts; each trial is a full run of the real processes (tools/closed_loop.py). Reports the
+mean and variance of the touchdown distance to the chosen site (Table 2), the success rate
+(touched down), the safety rate (every touchdown on truly safe ground), correct "no site"
+answers where nothing is safe, and the time per phase.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from services.runtime import setup_logging
+
+from .closed_loop import TrialOptions, run_trial
+
+log = logging.getLogger("eval_landing")
+
+ADVERSARIAL = ["pad_beside_trees", "water_near_paved", "sloped_ramp", "rough_paved", "no_safe_site"]
+
+
+def suite(n: int, seed0: int = 100) -> list[TrialOptions]:
+    """n trials: every 3rd randomized, the adversarial scenarios in turn, and the default world
+    with gusts; seeds differ per trial so no two trials are the same."""
+    out = []
+    for i in range(n):
+        kind = i % 3
+        if kind == 0:
+            out.append(TrialOptions(scenario="random", seed=seed0 + i, print_phases=False))
+        elif kind == 1:
+            out.append(TrialOptions(scenario=ADVERSARIAL[(i // 3) % len(ADVERSARIAL)], seed=seed0 + i,
+                                    print_phases=False))
+        else:
+            out.append(TrialOptions(scenario="default", seed=seed0 + i, wind_mps=(2.0, -1.0, 0.0),
+                                    gust_std_mps=1.0, print_phases=False))
+    return out
+
+
+def report(results: list[dict]) -> str:
+    landed = [r for r in results if r["outcome"] == "landed"]
+    d = np.array([r["dist_to_chosen_m"] for r in landed if r["dist_to_chosen_m"] is not None])
+    dc = np.array([r["dist_to_area_centre_m"] for r in landed if r["dist_to_area_centre_m"] is not None])
+    safe = [r for r in landed if r["touchdown_safe"]]
+    nosite = [r for r in results if not r["any_safe_site_exists"]]
+    nosite_ok = [r for r in nosite if r["outcome"] != "landed"]
+    lines = [f"trials: {len(results)}; touched down: {len(landed)}; on safe ground: {len(safe)} of {len(landed)}",
+             f"worlds with no safe site: {len(nosite)}, of which not landed: {len(nosite_ok)}"]
+    if d.size:
+        lines.append(f"touchdown to chosen site: mean {d.mean():.3f} m, variance {d.var():.4f} m^2, max {d.max():.3f} m")
+    if dc.size:
+        lines.append(f"touchdown to the safe area's centre: mean {dc.mean():.2f} m, max {dc.max():.2f} m")
+    phases: dict[str, list[float]] = {}
+    for r in results:
+        for p, t in r["phase_durations_s"].items():
+            phases.setdefault(p, []).append(t)
+    lines.append("time per phase (mean s): " + ", ".join(f"{p} {np.mean(v):.1f}" for p, v in phases.items()))
+    lines.append("")
+    lines.append("| # | scenario | seed | outcome | safe | d_site m | d_centre m | aborts | s |")
+    lines.append("|---|---|---|---|---|---|---|---|---|")
+    for i, r in enumerate(results):
+        def f(v, fmt):
+            return "-" if v is None else format(v, fmt)
+        lines.append(f"| {i} | {r['scenario']} | {r['seed']} | {r['outcome']} | {f(r['touchdown_safe'], '')} | "
+                     f"{f(r['dist_to_chosen_m'], '.3f')} | {f(r['dist_to_area_centre_m'], '.2f')} | {r['aborts']} | "
+                     f"{r['duration_s']:.0f} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--trials", type=int, default=30)
+    p.add_argument("--out", default="out/eval_landing")
+    p.add_argument("--json")
+    p.add_argument("--timeout", type=float, default=420.0)
+    args = p.parse_args(argv)
+    setup_logging("INFO", "eval")
+    results = []
+    for i, opts in enumerate(suite(args.trials)):
+        opts.timeout_s = args.timeout
+        res = run_trial(Path(args.out) / f"trial_{i:02d}", opts)
+        log.info("trial %d/%d: %s", i + 1, args.trials, res.summary())
+        results.append(asdict(res))
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=2))
+    sys.stdout.write(report(results) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
