@@ -1,0 +1,45 @@
+"""Smoke test of the LIO evaluation: our LIO only, a 5 s hover over a small world, no cache."""
+
+import json
+
+import numpy as np
+
+from tools.bench import eval_lio
+from tools.bench.flights import FlightSpec, render_flight
+
+SPEC = {"name": "smoke_hover", "world": "default", "manoeuvre": "hover", "duration_s": 5.0, "seed": 1,
+        "world_size_m": 40.0}
+
+
+def test_flight_truth_is_consistent_with_imu_and_sweeps():
+    fl = render_flight(FlightSpec(**{**SPEC, "duration_s": 2.5}))
+    assert fl.n_sweeps >= 20, f"only {fl.n_sweeps} sweeps in 2.5 s at 10 Hz"
+    st, xyz, toff, ring = fl.sweep(fl.n_sweeps - 1)
+    assert xyz.shape[0] > 20000 and xyz.dtype == np.float32, f"sweep of {xyz.shape} {xyz.dtype}"
+    assert toff.min() >= 0 and toff.max() < 100_000_000, f"offsets {toff.min()}..{toff.max()} ns"
+    # static start: the accelerometer reads +g on body z, the gyro about zero
+    rest = fl.imu_stamp_ns < 900_000_000
+    f = fl.imu_accel[rest].mean(axis=0)
+    assert abs(f[2] - 9.80665) < 0.1 and np.abs(f[:2]).max() < 0.1, f"mean specific force at rest {f}"
+    # the truth poses put the sweep's ground points on the terrain: median height error ~ noise
+    T = fl.truth_T(st + toff.astype(np.int64)) @ fl.T_body_lidar
+    z_map = np.einsum("nj,nj->n", T[:, 2, :3], xyz.astype(np.float64)) + T[:, 2, 3]
+    below = z_map - fl.traj.origin_m[2]
+    assert np.median(below) < -9.0, f"points not below the vehicle (median {np.median(below):.2f} m)"
+
+
+def test_eval_ours_on_short_hover(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    rc = eval_lio.main(["--spec", json.dumps(SPEC), "--methods", "ours", "--memory-minutes", "0",
+                        "--no-cache", "--json", str(out)])
+    assert rc == 0
+    md = capsys.readouterr().out
+    assert "| smoke_hover | ours |" in md, f"no table row for the flight in:\n{md}"
+    rep = json.loads(out.read_text())
+    assert rep["threads"]["OMP_NUM_THREADS"] == "1", rep["threads"]
+    (row,) = rep["results"]
+    for key in ("ate_m", "max_m", "final_m", "rpe_1s_m", "ms_median", "ms_p90", "n_poses", "n_sweeps"):
+        assert key in row, f"missing {key} in {sorted(row)}"
+    assert row["n_poses"] >= row["n_sweeps"] - 3, f"{row['n_poses']} poses of {row['n_sweeps']} sweeps"
+    assert row["ate_m"] < 0.3, f"ATE {row['ate_m']:.3f} m on a 5 s hover"
+    assert 0 < row["ms_median"] < 2000, f"median {row['ms_median']} ms per sweep"
