@@ -96,11 +96,12 @@ class Service:
         if self._session is None:
             self._session = open_session(self.config.zenoh)
         self.bus = Bus(self._session, self.keys, self.stats)
-        self._token = declare_alive(self._session, self.keys, self.name)
         self._health_pub = self._session.declare_publisher(self.keys.health(self.name))
         if self._output_dir is not None:
             write_resolved(self.config, self._output_dir / f"{self.name}.resolved.toml")
         self.setup(self.bus)
+        # alive means ready: peers see the token only once setup() has succeeded
+        self._token = declare_alive(self._session, self.keys, self.name)
         return self.bus
 
     def publish_health(self) -> Health:

@@ -8,7 +8,7 @@ import subprocess
 import sys
 import time
 
-from conftest import free_port
+from support.net import free_port
 from services.runtime import Bus, Fifo, LivelinessWatcher, open_session
 from shared_schema import Keys
 from shared_schema import messages as m
