@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+from pathlib import Path
 import subprocess
 import sys
 import time
@@ -84,3 +85,14 @@ def test_sim_process_publishes_sensors_in_real_time(tmp_path, client_settings, r
     # truth: the vehicle sits still on the ground
     z = np.array([m.position_m[2] for m in got["truth"]])
     assert len(z) > 5 and np.ptp(z) < 0.01, f"{len(z)} truth messages, vehicle moved on the ground by {np.ptp(z)} m"
+
+
+def test_shipped_sim_calibration_matches_the_simulated_mounts():
+    from services.runtime.calibration import load_calibration
+    from tools.sim.runner import calibration_for
+    from tools.sim.scenario import load_scenario
+
+    shipped = load_calibration(Path(__file__).resolve().parents[3] / "deploy" / "calibration" / "sim_uav.toml")
+    truth = calibration_for(load_scenario("default"))
+    for name in ("T_body_camera", "T_body_lidar", "T_body_imu"):
+        assert np.allclose(shipped.matrix(name), truth.matrix(name), atol=1e-9), name
