@@ -265,7 +265,7 @@ function drawMap() {
   const X = (x) => ox + (x - x0) * scale, Y = (y) => H - (oy + (y - y0) * scale);  // y (north) up
 
   if (m && m.x_m) {
-    const size = Math.max(1.5, m.cell_m * scale);
+    const size = Math.max(1.5, m.cell_m * scale + 0.5);  // overlap a little: no seams
     const colours = config.classes.map((c) => rgb(c.rgb));
     for (let i = 0; i < m.x_m.length; i++) {
       ctx.fillStyle = colours[m.label[i]] || "#fff";

@@ -36,6 +36,19 @@ PHASE = "SELECT"
 REASON = "site 0 proposed, waiting for the operator"
 TARGET = np.array([12.0, -4.0, 0.1])
 MAP_COLOURS_CLASS = 3  # grass
+# the autopilot's position runs along this segment (10 steps, then starts over): a trajectory to draw
+PATH_START, PATH_END, PATH_STEPS = np.array([-5.0, -8.0, 25.0]), np.array([3.0, 2.0, 25.0]), 10
+
+
+def path_point(i: int) -> np.ndarray:
+    return PATH_START + (PATH_END - PATH_START) * ((i % (PATH_STEPS + 1)) / PATH_STEPS)
+
+
+def on_path(p, tol_m: float = 1e-3) -> bool:
+    """Whether point p lies on the segment PATH_START..PATH_END."""
+    d = PATH_END - PATH_START
+    u = float(np.dot(np.asarray(p) - PATH_START, d) / np.dot(d, d))
+    return -1e-9 <= u <= 1 + 1e-9 and float(np.linalg.norm(PATH_START + u * d - p)) <= tol_m
 
 
 def make_map() -> MapSnapshot:
@@ -117,7 +130,7 @@ def health(service: str, t0: float) -> Health:
 
 @pytest.fixture
 def vehicle(client_settings):
-    """A real client session publishing every message kind at 10 Hz and health at 5 Hz."""
+    """A real client session publishing every message kind at 10 Hz (the map at 2 Hz), health at 5 Hz."""
     from services.runtime import declare_alive, open_session
 
     session = open_session(client_settings)
@@ -137,9 +150,13 @@ def vehicle(client_settings):
     def loop() -> None:
         payloads = {t: m.encode() for t, m in fv.messages.items()}
         i = 0
+        tel = fv.messages[K.FLIGHT_TELEMETRY]
         while not fv.stop.wait(0.1):
+            tel.position_m = path_point(i)
+            payloads[K.FLIGHT_TELEMETRY] = tel.encode()
             for t, p in pubs.items():
-                p.put(payloads[t])
+                if t != K.MAPPING_MAP or i % 5 == 0:  # the map at 2 Hz, like a mapping service
+                    p.put(payloads[t])
             if i % 2 == 0:
                 for s, p in hpubs.items():
                     p.put(health(s, t0).encode())

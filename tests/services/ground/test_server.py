@@ -14,7 +14,7 @@ import urllib.request
 import cv2
 import numpy as np
 import pytest
-from ground_fake import PHASE, REASON, SERVICES, TARGET, VEHICLE, decode_commands, wait_for
+from ground_fake import PHASE, REASON, SERVICES, TARGET, VEHICLE, decode_commands, on_path, wait_for
 
 from services.ground import server
 from services.ground.view import downsample_map
@@ -70,7 +70,7 @@ def test_state_map_preview_and_events_carry_the_published_values(vehicle, ground
     assert s["state"]["phase"] == PHASE and s["state"]["reason"] == REASON
     assert s["state"]["awaiting_approval"] is True
     assert s["state"]["target_m"] == pytest.approx(TARGET.tolist())
-    assert s["telemetry"]["position_m"] == pytest.approx([3.0, 2.0, 25.0])
+    assert on_path(s["telemetry"]["position_m"]), s["telemetry"]["position_m"]
     assert s["telemetry"]["altitude_amsl_m"] is None, "NaN must become null, not invalid JSON"
     assert s["telemetry"]["battery_remaining"] == pytest.approx(0.77)
     assert s["odometry"]["n_features"] == 812
@@ -90,7 +90,9 @@ def test_state_map_preview_and_events_carry_the_published_values(vehicle, ground
     assert rows["flight"]["uptime_s"] >= 100.0 and rows["flight"]["health_age_s"] < 2.0
     assert s["link"]["rates_hz"]["rx:flight/state"] > 0, s["link"]
 
-    m = get_json(gs.url, "/api/map")
+    m = wait_for(lambda: (lambda j: j if len(j["trajectory"]["telemetry"]) >= 3 else None)(
+        get_json(gs.url, "/api/map")), 3.0, 0.1)
+    assert m, "the moving autopilot position never made a trajectory"
     snap = m["map"]
     assert snap["n_points"] == 19200 and 0 < len(snap["x_m"]) <= 20000
     assert len(snap["x_m"]) == len(snap["y_m"]) == len(snap["label"])
@@ -98,10 +100,15 @@ def test_state_map_preview_and_events_carry_the_published_values(vehicle, ground
     assert snap["bounds"] == pytest.approx([-10.0, -15.0, 29.75, 14.75])
     assert m["target_m"] == pytest.approx(TARGET.tolist())
     assert sorted(x["score"] for x in m["sites"]) == pytest.approx([0.55, 0.91])
-    assert m["trajectory"]["telemetry"][-1] == pytest.approx([3.0, 2.0, 25.0])
+    traj = m["trajectory"]["telemetry"]
+    assert all(on_path(p) for p in traj), traj
     assert m["trajectory"]["odometry"][-1] == pytest.approx([3.1, 2.1, 24.9])
-    again = get_json(gs.url, f"/api/map?have={snap['seq']}")
-    assert again["map"] == {"seq": snap["seq"], "unchanged": True}
+    def unchanged():  # a map the browser already has is not sent again (a newer one may race in)
+        seq = get_json(gs.url, "/api/state")["map"]["seq"]
+        again = get_json(gs.url, f"/api/map?have={seq}")["map"]
+        assert again["seq"] >= seq and (again.get("unchanged") or len(again["x_m"]) == len(snap["x_m"]))
+        return again == {"seq": seq, "unchanged": True}
+    assert wait_for(unchanged, 3.0), "/api/map?have=<current seq> sent the map again"
 
     status, headers, jpeg = get(gs.url, "/preview.jpg")
     assert status == 200 and headers["Content-Type"] == "image/jpeg"
