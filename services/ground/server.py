@@ -100,6 +100,10 @@ class Dashboard:
                            "odometry": self.view.trajectory("odometry")},
         }
 
+    def refused(self) -> None:
+        with self._lock:
+            self.commands_refused += 1
+
     def command(self, command: str) -> OperatorCommand:
         """Put an OperatorCommand on gcs/command/<command>. The caller checked the role."""
         if command not in COMMANDS:
@@ -109,7 +113,8 @@ class Dashboard:
             rid = self._request_id
         msg = OperatorCommand(stamp_ns=time.time_ns(), command=command, operator=self.operator, request_id=rid)
         self.view.session.put(self.view.keys.gcs_command(command), msg.encode())
-        self.commands_sent += 1
+        with self._lock:
+            self.commands_sent += 1
         log.info("operator %s: sent %s (request %d)", self.operator, command, rid)
         return msg
 
@@ -214,7 +219,7 @@ class Handler(BaseHTTPRequestHandler):
                 return
             command = path[len("/api/command/"):]
             if d.role != "operator":
-                d.commands_refused += 1
+                d.refused()
                 log.warning("refused %s from %s: this ground station is an observer", command, self.address_string())
                 self._error(HTTPStatus.FORBIDDEN, "observer role: commands are not allowed")
                 return
@@ -225,23 +230,23 @@ class Handler(BaseHTTPRequestHandler):
             body = self.rfile.read(length) if length > 0 else b""
             ctype = (self.headers.get("Content-Type") or "").split(";")[0].strip().lower()
             if ctype != "application/json":
-                d.commands_refused += 1
+                d.refused()
                 self._error(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "commands need Content-Type: application/json")
                 return
             origin = self.headers.get("Origin")
             if origin and urlsplit(origin).netloc != self.headers.get("Host"):
-                d.commands_refused += 1
+                d.refused()
                 self._error(HTTPStatus.FORBIDDEN, f"cross-origin command from {origin} refused")
                 return
             if body:
                 try:
                     json.loads(body)
                 except ValueError:
-                    d.commands_refused += 1
+                    d.refused()
                     self._error(HTTPStatus.BAD_REQUEST, "body is not JSON")
                     return
             if command not in COMMANDS:
-                d.commands_refused += 1
+                d.refused()
                 self._error(HTTPStatus.NOT_FOUND, f"unknown command {command!r}; one of {', '.join(COMMANDS)}")
                 return
             try:
@@ -299,6 +304,7 @@ class GroundStation:
 
     def close(self) -> None:
         self.dashboard.stop.set()
+        self.view.wake()  # SSE streams see the stop at once
         self.httpd.shutdown()
         self.httpd.server_close()
         self.thread.join(2.0)

@@ -114,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.watch <= 0 or args.wait < 0:
         log.error("--watch must be > 0 and --wait >= 0")
         return 2
+    # the view itself shows services coming and going; keep stderr for problems
+    logging.getLogger("services.runtime.liveliness").setLevel(logging.WARNING)
     try:
         view = VehicleView.open(settings_from_args(args), args.vehicle, retry_s=5.0)
     except Exception as e:  # BusError, bad vehicle id

@@ -209,6 +209,12 @@ class VehicleView:
             self._cv.wait_for(lambda: self.version != version, timeout_s)
             return self.version
 
+    def wake(self) -> None:
+        """Release every `wait_change` now (used when shutting down)."""
+        with self._cv:
+            self.version += 1
+            self._cv.notify_all()
+
     def latest(self, name: str) -> Received | None:
         with self._cv:
             return self._latest.get(name)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import http.client
 import json
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -15,6 +16,7 @@ import cv2
 import numpy as np
 import pytest
 from ground_fake import PHASE, REASON, SERVICES, TARGET, VEHICLE, decode_commands, on_path, wait_for
+from support.net import free_port
 
 from services.ground import server
 from services.ground.view import downsample_map
@@ -253,3 +255,29 @@ def test_status_once_without_a_vehicle_exits_1(router_endpoint, subprocess_env):
     p = run_status(router_endpoint, subprocess_env, "nobody")
     assert p.returncode == 1, (p.stdout, p.stderr)
     assert "no service seen" in p.stdout and "phase: - (no flight/state received)" in p.stdout
+
+
+def test_lars_ground_subprocess_serves_and_stops_on_sigint(vehicle, router_endpoint, subprocess_env):
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    p = subprocess.Popen([sys.executable, "-m", "services.runtime.cli", "ground", "--connect", router_endpoint,
+                          "--vehicle", VEHICLE, "--http", f"127.0.0.1:{port}", "--role", "operator",
+                          "--operator", "sub"], env=subprocess_env, stderr=subprocess.PIPE, text=True)
+    try:
+        def phase():
+            try:
+                return (get_json(url, "/api/state")["state"] or {}).get("phase")
+            except (urllib.error.URLError, ConnectionError):
+                return None
+        assert wait_for(phase, 15.0, 0.2) == PHASE
+        status, body = post(url, "/api/command/resume")
+        assert status == 200
+        got = wait_for(lambda: decode_commands(vehicle), 3.0)
+        assert [(c.command, c.operator) for _, c in got] == [("resume", "sub")]
+        p.send_signal(signal.SIGINT)
+        assert p.wait(timeout=5) == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert "ground station (operator) for uav7 at http://127.0.0.1:" in p.stderr.read()
