@@ -1,9 +1,11 @@
 """The dashboard in a real headless Chromium (Debian's package, driven by Playwright): it must
 show the published phase, services, map and preview, and put an operator's Abort on the bus;
-an observer gets no buttons. Skips (with the reason) only when chromium or playwright is missing."""
+an observer gets no buttons. Skips (with the reason) only when chromium or playwright is missing;
+$LARS_CHROMIUM names another chromium binary."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 from pathlib import Path
@@ -12,7 +14,7 @@ import pytest
 from ground_fake import PHASE, SERVICES, decode_commands, wait_for
 
 REPO = Path(__file__).resolve().parents[3]
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMIUM = os.environ.get("LARS_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 MAP_BG = (16, 20, 26)  # app.js MAP_BG #10141a

@@ -281,3 +281,22 @@ def test_lars_ground_subprocess_serves_and_stops_on_sigint(vehicle, router_endpo
             p.kill()
             p.wait()
     assert "ground station (operator) for uav7 at http://127.0.0.1:" in p.stderr.read()
+
+
+def test_malformed_bus_messages_are_dropped_and_counted(vehicle, ground):
+    gs = ground("observer")
+    wait_full_state(gs.url)
+    keys = vehicle.keys
+    for key in (keys.topic(K.FLIGHT_STATE), keys.topic(K.MAPPING_MAP), keys.health("vision")):
+        vehicle.session.put(key, b"\x93not a message")
+    # a valid message of the wrong type on a topic is a decode error too
+    vehicle.session.put(keys.topic(K.VISION_PREVIEW), vehicle.messages[K.VISION_TRACK].encode())
+
+    def drops():
+        d = get_json(gs.url, "/api/state")["link"]["drops"]
+        return d if len(d) == 4 else None
+    d = wait_for(drops, 3.0)
+    assert d and set(d) == {"decode:flight/state", "decode:mapping/map", "decode:health", "decode:vision/preview"}, d
+    s = get_json(gs.url, "/api/state")
+    assert s["state"]["phase"] == PHASE and s["link"]["last_error"]
+    assert get(gs.url, "/preview.jpg")[0] == 200
