@@ -91,22 +91,39 @@ class _ImuFeeder:
             self.k += 1
 
 
-def _yaw(R: np.ndarray) -> float:
-    return math.atan2(R[1, 0], R[0, 0])
+class _StdoutToStderr:
+    """Sends file descriptor 1 to stderr while a baseline runs: their C++ cores log to stdout,
+    which carries the markdown report."""
+
+    def __enter__(self) -> None:
+        sys.stdout.flush()
+        self._saved = os.dup(1)
+        os.dup2(2, 1)
+
+    def __exit__(self, *exc) -> None:
+        sys.stdout.flush()
+        os.dup2(self._saved, 1)
+        os.close(self._saved)
 
 
 # ------------------------------------------------------------------------------------ methods
+OURS_OVERRIDES: dict[str, float] = {}  # LioConfig fields set by --ours-set (a candidate tuning)
+
+
 def run_ours(fl: Flight, prior: bool = False, prior_seed: int = 0, on_sweep=None) -> RunResult:
     """Our LioPipeline; with ``prior`` an autopilot-like pose (GNSS position with a random-walk
     drift and white noise, attitude with a few degrees of yaw error) is added at every sweep end."""
     p0, R0 = fl.initial_pose()
-    pipe = LioPipeline(
-        LioConfig(
-            T_body_lidar=fl.T_body_lidar,
-            initial_position_m=tuple(float(v) for v in p0),
-            initial_quat_xyzw=tuple(float(v) for v in rot_to_quat_xyzw(R0)),
-        )
+    cfg = LioConfig(
+        T_body_lidar=fl.T_body_lidar,
+        initial_position_m=tuple(float(v) for v in p0),
+        initial_quat_xyzw=tuple(float(v) for v in rot_to_quat_xyzw(R0)),
     )
+    for k, v in OURS_OVERRIDES.items():
+        if not hasattr(cfg, k):
+            raise ValueError(f"--ours-set: LioConfig has no field {k!r}")
+        setattr(cfg, k, type(getattr(cfg, k))(v))
+    pipe = LioPipeline(cfg)
     feed = _ImuFeeder(fl, pipe.add_imu)
     pri = _Prior(fl, prior_seed) if prior else None
     stamps, Ts, ms, pts = [], [], [], []
@@ -128,7 +145,9 @@ def run_ours(fl: Flight, prior: bool = False, prior_seed: int = 0, on_sweep=None
             Ts.append(res.T_map_body)
         if on_sweep is not None:
             on_sweep(i, pipe, res)
-    out = RunResult("ours+prior" if prior else "ours", fl.spec.name, np.asarray(stamps, np.int64),
+    tag = "".join(f",{k}={v:g}" for k, v in OURS_OVERRIDES.items())
+    tag = f"[{tag[1:]}]" if tag else ""
+    out = RunResult(("ours+prior" if prior else "ours") + tag, fl.spec.name, np.asarray(stamps, np.int64),
                     np.asarray(Ts).reshape(-1, 4, 4), np.asarray(ms), fl.n_sweeps, n_fail)
     drops = {k: v for k, v in pipe.stats.items() if k.startswith("dropped_") or k in ("degenerate_sweeps",
                                                                                       "registration_rejected")}
@@ -401,12 +420,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--methods", nargs="*", default=list(METHODS), help=f"any of {', '.join(METHODS)}")
     ap.add_argument("--memory-minutes", type=float, default=10.0, help="0 to skip the memory flight")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--ours-set", nargs="*", default=[], metavar="FIELD=VALUE",
+                    help="LioConfig overrides for ours (a candidate tuning), e.g. voxel_m=2.0")
     ap.add_argument("--spec", type=str, default=None, help="a JSON FlightSpec instead of --flights (tests)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     for m in args.methods:
         if m not in RUNNERS:
             ap.error(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    OURS_OVERRIDES.clear()
+    for kv in args.ours_set:
+        k, _, v = kv.partition("=")
+        if not hasattr(LioConfig(), k) or not v:
+            ap.error(f"--ours-set {kv!r}: not FIELD=VALUE of a LioConfig field")
+        OURS_OVERRIDES[k] = float(v)
     if args.spec:
         specs = [FlightSpec(**json.loads(args.spec))]
     else:
@@ -417,6 +444,24 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict] = []
     skipped: dict[str, str] = {}
     t_all = time.perf_counter()
+
+    def report(mem: dict | None, partial: bool) -> dict:
+        return {
+            "command": "python -m tools.bench.eval_lio " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "partial": partial,
+            "machine": {"platform": platform.platform(), "python": platform.python_version(),
+                        "cpus": os.cpu_count(), "loadavg_end": os.getloadavg()},
+            "threads": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
+            "ours_overrides": dict(OURS_OVERRIDES),
+            "flights": {s.name: s.__dict__ for s in specs},
+            "results": rows, "memory": mem, "skipped": skipped, "wall_s": time.perf_counter() - t_all,
+        }
+
+    def write(rep: dict) -> None:
+        if args.json:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(rep, indent=1, default=float))
+
     for spec in specs:
         fl = load_or_render(spec, None if args.no_cache else args.cache)
         for m in args.methods:
@@ -425,7 +470,9 @@ def main(argv: list[str] | None = None) -> int:
             if m == "ours+prior" and spec.world != "flat":
                 continue
             try:
-                res = RUNNERS[m](fl)
+                with _StdoutToStderr():
+                    res = RUNNERS[m](fl)
+                    gc.collect()  # the baselines' destructors print their profiles here
             except MethodUnavailable as e:
                 skipped[m] = str(e)
                 continue
@@ -434,19 +481,11 @@ def main(argv: list[str] | None = None) -> int:
             logger.info("%s %s ATE %s", spec.name, m, row.get("ate_m"))
             print(f"# {spec.name:22s} {m:10s} ATE {_f(row.get('ate_m'), 3)} m  "
                   f"{_f(row.get('ms_median'), 1)} ms", file=sys.stderr, flush=True)
+        del fl
+        write(report(None, partial=True))
     mem = memory_run(args.memory_minutes) if args.memory_minutes > 0 and "ours" in args.methods else None
-    report = {
-        "command": "python -m tools.bench.eval_lio " + " ".join(argv if argv is not None else sys.argv[1:]),
-        "machine": {"platform": platform.platform(), "python": platform.python_version(),
-                    "cpus": os.cpu_count(), "loadavg_end": os.getloadavg()},
-        "threads": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
-        "flights": {s.name: s.__dict__ for s in specs},
-        "results": rows, "memory": mem, "skipped": skipped, "wall_s": time.perf_counter() - t_all,
-    }
+    write(report(mem, partial=False))
     sys.stdout.write(markdown(rows, mem, skipped))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=1, default=float))
     return 0
 
 

@@ -20,6 +20,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
@@ -359,7 +360,7 @@ def load_or_render(spec: FlightSpec, cache_dir: Path | str | None) -> Flight:
         return fl
     fl = render_flight(spec)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
+    tmp = path.with_suffix(f".tmp{os.getpid()}.npz")
     np.savez(tmp, origin_m=fl.traj.origin_m, yaw0_rad=fl.traj.yaw0_rad, T_body_lidar=fl.T_body_lidar,
              sweep_stamp_ns=fl.sweep_stamp_ns, sweep_start=fl.sweep_start, xyz_m=fl.xyz_m,
              t_offset_ns=fl.t_offset_ns, ring=fl.ring, imu_stamp_ns=fl.imu_stamp_ns, imu_gyro=fl.imu_gyro,
