@@ -341,8 +341,9 @@ def _rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def memory_run(minutes: float, cache_world: str = "default") -> dict:
-    """RSS of our pipeline over a long survey flight (sweeps rendered as they are consumed)."""
+def memory_run(minutes: float, cache_world: str = "default", progress: Path | None = None) -> dict:
+    """RSS of our pipeline over a long survey flight (sweeps rendered as they are consumed); with
+    ``progress`` each sample is also appended to that JSON-lines file as it is taken."""
     spec = FlightSpec(f"survey_{minutes:g}min", cache_world, "survey", 60.0 * minutes + 1.5, seed=11)
     fl = render_flight(spec, stream=True)
     samples: list[tuple[float, float, int]] = []
@@ -352,6 +353,12 @@ def memory_run(minutes: float, cache_world: str = "default") -> dict:
     def on_sweep(i, pipe, res):
         if i % 50 == 0:
             samples.append((i / 10.0, _rss_mb(), int(pipe.map.n)))
+            if progress is not None:
+                with open(progress, "a") as f:
+                    Tg = fl.truth_T(np.array([res.stamp_ns]))[0] if res is not None else None
+                    err = float(np.linalg.norm(res.T_map_body[:3, 3] - Tg[:3, 3])) if res is not None else None
+                    f.write(json.dumps({"t_s": samples[-1][0], "rss_mb": samples[-1][1],
+                                        "map_voxels": samples[-1][2], "pos_err_m": err}) + "\n")
 
     res = run_ours(fl, on_sweep=on_sweep)
     m = evaluate(res, fl)
@@ -479,11 +486,13 @@ def main(argv: list[str] | None = None) -> int:
             row = evaluate(res, fl)
             rows.append(row)
             logger.info("%s %s ATE %s", spec.name, m, row.get("ate_m"))
-            print(f"# {spec.name:22s} {m:10s} ATE {_f(row.get('ate_m'), 3)} m  "
-                  f"{_f(row.get('ms_median'), 1)} ms", file=sys.stderr, flush=True)
+            sys.stderr.write(f"# {spec.name:22s} {m:10s} ATE {_f(row.get('ate_m'), 3)} m  "
+                             f"{_f(row.get('ms_median'), 1)} ms\n")
+            sys.stderr.flush()
         del fl
         write(report(None, partial=True))
-    mem = memory_run(args.memory_minutes) if args.memory_minutes > 0 and "ours" in args.methods else None
+    prog = args.json.with_suffix(".mem.jsonl") if args.json else None
+    mem = memory_run(args.memory_minutes, progress=prog) if args.memory_minutes > 0 and "ours" in args.methods else None
     write(report(mem, partial=False))
     sys.stdout.write(markdown(rows, mem, skipped))
     return 0

@@ -59,8 +59,8 @@ def _ramp(t: np.ndarray, t0: float, t1: float) -> np.ndarray:
 def _cruise(t: np.ndarray, t0: float, t1: float, ramp_s: float) -> np.ndarray:
     """Distance (in units of cruise speed x s) of a move that accelerates over ramp_s, cruises and
     decelerates over ramp_s between t0 and t1: the integral of a smooth speed profile."""
-    # speed profile s(t) = smooth7 up, 1, smooth7 down; integrate numerically via closed form of
-    # the integral of smooth7: I(x) = x^5 (7 - 14x + 10x^2 - 2.5x^3) ... times ramp_s
+    # speed profile: smooth7 up, 1, smooth7 down; integrated in closed form with the integral of
+    # smooth7, I(x) = x^5 (7 - 14x + 10x^2 - 2.5x^3), I(1) = 1/2
     def i7(x: np.ndarray) -> np.ndarray:
         x = np.clip(x, 0.0, 1.0)
         return x**5 * (7.0 - 14.0 * x + 10.0 * x**2 - 2.5 * x**3)
