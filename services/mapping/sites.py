@@ -238,6 +238,12 @@ class CandidateEvaluation:
 # ---------------------------------------------------------------------------------------
 
 
+def _lo_hi(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N,2) -> (min (2,), max (2,)), one column at a time (a reduce over axis 0 of a strided
+    (N,2) view is about 10x slower in numpy)."""
+    return np.array([xy[:, 0].min(), xy[:, 1].min()]), np.array([xy[:, 0].max(), xy[:, 1].max()])
+
+
 @dataclass
 class _Clean:
     points: np.ndarray  # (N,3) float64
@@ -266,11 +272,14 @@ def _clean(points_map: np.ndarray, labels: np.ndarray, confidences: np.ndarray |
     if conf is not None and conf.shape[0] != pts.shape[0]:
         raise SiteInputError(f"confidences must be ({pts.shape[0]},), got {conf.shape}")
     lab_f = lab.astype(np.float64)
-    finite = np.isfinite(pts).all(axis=1)
+    all_finite = bool(np.isfinite(pts).all())
+    finite = None if all_finite else np.isfinite(pts).all(axis=1)
     bad = ~np.isfinite(lab_f) | (lab_f < -1) | (lab_f >= NUM_CLASSES)
     labi = np.where(bad, -1, np.nan_to_num(lab_f, nan=-1)).astype(np.int64)
     if conf is not None and cfg.min_label_confidence > 0:
         labi = np.where(~(conf >= cfg.min_label_confidence), -1, labi)
+    if finite is None:  # the usual case: no copies
+        return _Clean(pts, labi, 0, int(bad.sum()))
     return _Clean(pts[finite], labi[finite], int((~finite).sum()), int((bad & finite).sum()))
 
 
@@ -293,8 +302,9 @@ class _Grid:
         return _Grid(lo, float(cell_m), (int(n[0]), int(n[1])))
 
     def index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ij = np.floor((xy - self.origin) / self.cell_m).astype(np.int64)
-        return np.clip(ij[:, 0], 0, self.shape[0] - 1), np.clip(ij[:, 1], 0, self.shape[1] - 1)
+        i = np.floor((xy[:, 0] - self.origin[0]) / self.cell_m).astype(np.int64)
+        j = np.floor((xy[:, 1] - self.origin[1]) / self.cell_m).astype(np.int64)
+        return np.clip(i, 0, self.shape[0] - 1, out=i), np.clip(j, 0, self.shape[1] - 1, out=j)
 
     def flat(self, xy: np.ndarray) -> np.ndarray:
         i, j = self.index(xy)
@@ -336,7 +346,7 @@ class _MapGrids:
     def build(clean: _Clean, cfg: SiteSearchConfig) -> _MapGrids:
         xy = clean.points[:, :2]
         pad = cfg.descent_radius + cfg.candidate_radius_m + 2 * cfg.grid_cell_m
-        grid = _Grid.around(xy.min(axis=0), xy.max(axis=0), cfg.grid_cell_m, pad, cfg.max_grid_cells)
+        grid = _Grid.around(*_lo_hi(xy), cfg.grid_cell_m, pad, cfg.max_grid_cells)
         ncell = grid.shape[0] * grid.shape[1]
         cell = grid.flat(xy)
         count_all = np.bincount(cell, minlength=ncell)
@@ -531,9 +541,10 @@ def _evaluate_class(
 
     _tick("setup")
     # Step 1: fine grid of class points: one centroid per cell.
+    (clo, chi), (plo, phi) = _lo_hi(cls[:, :2]), _lo_hi(centres)
     fine = _Grid.around(
-        np.minimum(cls[:, :2].min(axis=0), centres.min(axis=0)),
-        np.maximum(cls[:, :2].max(axis=0), centres.max(axis=0)),
+        np.minimum(clo, plo),
+        np.maximum(chi, phi),
         cfg.fine_cell_m,
         r + 2 * cfg.fine_cell_m,
         cfg.max_grid_cells,
@@ -663,13 +674,24 @@ def _evaluate_class(
 
 def _downsample_centres(xy: np.ndarray, spacing_m: float) -> np.ndarray:
     """(N,2) -> (C,2): centroid of the points in each occupied spacing_m cell."""
-    ij = np.floor((xy - xy.min(axis=0)) / spacing_m).astype(np.int64)
-    key = ij[:, 0] * (ij[:, 1].max() + 1) + ij[:, 1]
-    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    sx = np.bincount(inv, weights=xy[:, 0])
-    sy = np.bincount(inv, weights=xy[:, 1])
-    return np.stack([sx / cnt, sy / cnt], axis=1)
+    lo, _ = _lo_hi(xy)
+    i = np.floor((xy[:, 0] - lo[0]) / spacing_m).astype(np.int64)
+    j = np.floor((xy[:, 1] - lo[1]) / spacing_m).astype(np.int64)
+    nj = int(j.max()) + 1
+    key = i * nj + j
+    n = (int(i.max()) + 1) * nj
+    if n > 4 * key.size + 1_000_000:  # sparse over a huge extent: sort instead of a dense table
+        _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+        inv = inv.ravel()
+        sx = np.bincount(inv, weights=xy[:, 0])
+        sy = np.bincount(inv, weights=xy[:, 1])
+        return np.stack([sx / cnt, sy / cnt], axis=1)
+    cnt = np.bincount(key, minlength=n)
+    occ = np.flatnonzero(cnt)  # ascending keys: the order np.unique gives
+    sx = np.bincount(key, weights=xy[:, 0], minlength=n)[occ]
+    sy = np.bincount(key, weights=xy[:, 1], minlength=n)[occ]
+    c = cnt[occ]
+    return np.stack([sx / c, sy / c], axis=1)
 
 
 # ---------------------------------------------------------------------------------------
