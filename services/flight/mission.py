@@ -803,6 +803,11 @@ class Mission:
     def _on_alive(self, ev: ServiceAlive) -> None:
         was = self._alive.get(ev.name)
         self._alive[ev.name] = bool(ev.alive)
+        if ev.name == "mapping" and was is not None and was != ev.alive:
+            # a restarted mapping service starts a new map in a new frame: sites of the old one
+            # no longer mean anything, so none of them may be flown to
+            self._sites = None
+            self._best_known = None
         required = (ev.name == "vision" and self.cfg.require_vision) or (
             ev.name == "mapping" and self.cfg.require_mapping
         )

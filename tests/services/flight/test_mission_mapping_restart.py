@@ -1,7 +1,7 @@
 """No landing on stale data after a mapping restart, checked on the pure mission core.
 
 A restarted mapping service starts a new LIO map whose origin is wherever the vehicle was at the
-restart, so sites of the old map are in a frame that no longer exists. The split-host rig shows
+restart, so sites of the old map are in a frame that no longer exists. The split-host rig (tests/tools/splithost) shows
 the mission holds while mapping is gone and takes only new sites afterwards in SEARCH/MAP/SELECT
 (test_faults.py); this checks the one path that keeps a site across the restart: battery low
 lands at `_best_known`.
@@ -10,7 +10,6 @@ lands at `_best_known`.
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from services.flight import mission as mi
 
@@ -27,9 +26,6 @@ def _airborne_in_search() -> mi.Mission:
     return m
 
 
-@pytest.mark.xfail(strict=True, reason="services/flight/mission.py keeps _best_known (and _sites) across a mapping "
-                                        "restart: battery low then lands at a site of the old map's frame. Fix: clear "
-                                        "them in Mission._on_alive when mapping goes or comes back")
 def test_battery_low_after_mapping_restart_does_not_land_at_an_old_site():
     m = _airborne_in_search()
     m.handle(mi.LandingSites(2.0, [mi.Site(np.array([5.0, 5.0, 0.0]), 0.9)]))  # a site of the old map
@@ -44,7 +40,7 @@ def test_battery_low_after_mapping_restart_does_not_land_at_an_old_site():
 
 
 def test_battery_low_without_restart_lands_at_the_best_known_site():
-    """The same path without a restart: the best known site is used (what the xfail above must not do)."""
+    """The same path without a restart: the best known site is used."""
     m = _airborne_in_search()
     m.handle(mi.LandingSites(2.0, [mi.Site(np.array([5.0, 5.0, 0.0]), 0.9)]))
     m.handle(mi.Telemetry(3.0, np.array([0.0, 0.0, 6.0]), np.zeros(3), 0.0, True, True, False, 0.2))
