@@ -6,7 +6,7 @@ import re
 from pathlib import Path
 
 import zenoh
-from conftest import free_port
+from support.net import free_port
 
 from services.runtime import ZenohSettings, open_session
 

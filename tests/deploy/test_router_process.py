@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from conftest import free_port
+from support.net import free_port
 from secure_bus import Net, render
 
 from services.runtime import ZenohSettings, open_session

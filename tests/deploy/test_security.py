@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from conftest import free_port
+from support.net import free_port
 from secure_bus import Net, render
 
 from services.runtime import (
