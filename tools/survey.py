@@ -315,7 +315,13 @@ def read_laspy(path: Path, fmt: str) -> Cloud:
         if f.read(4) != b"LASF":
             raise SurveyInputError(f"{path}: not a LAS/LAZ file (no 'LASF' signature)")
     try:
-        las = laspy.read(str(path))
+        # laspy logs its own traceback for a truncated LAZ before raising; we report the error ourselves
+        las_log = logging.getLogger("laspy")
+        level, las_log.level = las_log.level, logging.CRITICAL + 1
+        try:
+            las = laspy.read(str(path))
+        finally:
+            las_log.setLevel(level)
         pts = np.stack([np.asarray(las.x, dtype=np.float64), np.asarray(las.y, dtype=np.float64),
                         np.asarray(las.z, dtype=np.float64)], axis=1)
         codes = np.asarray(las.classification).astype(np.float64)
