@@ -40,7 +40,11 @@ _LIO_AXIS_NAMES = {"x": "x", "y": "y", "z": "z", "rot_x": "roll", "rot_y": "pitc
 class LioSettings(StrictModel):
     """The LIO core's knobs that a user tunes; everything else keeps the core's defaults."""
 
-    voxel_m: float = Field(1.0, gt=0)
+    # 2 m voxels and 8 cm plane thickness: at 10-30 m the Bpearl's rings lie 1.5-3 m apart on the
+    # ground, so 1 m voxels hold one ring (a line, not a plane) and the LiDAR barely constrains
+    # the descent (tools/bench/eval_lio.py: ATE 0.29 m instead of divergence on the 30 m descent)
+    voxel_m: float = Field(2.0, gt=0)
+    plane_max_thickness_m: float = Field(0.08, gt=0)
     map_radius_m: float = Field(80.0, gt=0)
     max_features: int = Field(2000, ge=50)
     max_range_m: float = Field(100.0, gt=0)
@@ -181,7 +185,7 @@ class MappingService(Service):
         return LioConfig(T_body_lidar=self.calib.matrix("T_body_lidar"), T_body_imu=self.calib.matrix("T_body_imu"),
                          time_offset_lidar_to_imu_ns=self.calib.time_offset_lidar_to_imu_ns, voxel_m=s.voxel_m,
                          map_radius_m=s.map_radius_m, max_features=s.max_features, max_range_m=s.max_range_m,
-                         min_range_m=s.min_range_m)
+                         min_range_m=s.min_range_m, plane_max_thickness_m=s.plane_max_thickness_m)
 
     # ---- inputs -----------------------------------------------------------------------------
     def _feed_inputs(self) -> None:
