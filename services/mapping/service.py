@@ -49,7 +49,9 @@ class LioSettings(StrictModel):
     max_features: int = Field(2000, ge=50)
     max_range_m: float = Field(100.0, gt=0)
     min_range_m: float = Field(0.5, ge=0)
-    use_autopilot_prior: bool = False
+    # the autopilot estimate (flight/telemetry) holds x, y and yaw where the ground is flat and the
+    # LiDAR cannot (eval_lio: 20-67 m drift without it on flat ground, 0.14-0.18 m with it)
+    use_autopilot_prior: bool = True
     prior_position_std_m: float = Field(1.0, gt=0)
     prior_attitude_std_deg: float = Field(2.0, gt=0)
     imu_wait_s: float = Field(0.1, ge=0, le=1.0)  # how long a sweep waits for the IMU that covers it
