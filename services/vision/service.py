@@ -50,8 +50,10 @@ class TrackerSettings(StrictModel):
     search_model: str = str(MODELS / "siammask_search.onnx")
     providers: list[str] = Field(default_factory=lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
     intra_op_threads: int = Field(1, ge=0, le=64)
-    # any other TrackerConfig field (lost_score, lost_frames, reacq_*...), checked at start
-    options: dict[str, Any] = Field(default_factory=dict)
+    # any other TrackerConfig field (lost_score, lost_frames, reacq_*...), checked at start.
+    # lost_score: the shipped model's peak score is ~0.98 on the target and ~0.75 without it
+    # (validation pairs, model card), so a frame below 0.85 is not confident
+    options: dict[str, Any] = Field(default_factory=lambda: {"lost_score": 0.85})
 
 
 class PreviewConfig(StrictModel):
