@@ -64,6 +64,8 @@ class TrialOptions:
 DEMO_MISSION: dict[str, Any] = {
     "takeoff_alt_m": 5.0, "search_alt_m": 30.0, "map_alt_m": 10.0, "map_min_alt_m": 8.0,
     "camera_hfov_deg": 69.0, "search_extent_m": 70.0, "search_leg_m": 25.0,
+    # the site moves as the map refines: match within the footprint scale, abort after 3 misses
+    "site_match_radius_m": 1.5, "site_miss_limit": 3,
 }
 
 

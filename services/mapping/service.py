@@ -67,7 +67,9 @@ class FusionSettings(StrictModel):
 class SitesSettings(StrictModel):
     rate_hz: float = Field(2.0, gt=0, le=20)
     search_radius_m: float = Field(30.0, gt=0)  # search the map within this distance of the vehicle
-    search: dict[str, Any] = Field(default_factory=dict)  # SiteSearchConfig fields
+    # SiteSearchConfig fields; 20 sites so the flight service's re-check finds its site in every
+    # update (with 5, a site that slips to 6th as the map grows reads as gone and aborts FINAL)
+    search: dict[str, Any] = Field(default_factory=lambda: {"top_k": 20})
 
     @model_validator(mode="after")
     def _check_search(self) -> SitesSettings:
