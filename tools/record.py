@@ -439,7 +439,10 @@ def replay(session: Any, path: str | Path, rate: float | None = 1.0, keys: list[
     for m in msgs:
         key = _remap(m.key, remap_vehicle)
         if key not in pubs:
-            pubs[key] = session.declare_publisher(key)
+            import zenoh
+
+            # a replay never drops: block on a full queue rather than lose recorded messages
+            pubs[key] = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
     if settle_s > 0:
         stop.wait(settle_s)
     t_start = time.monotonic()
