@@ -91,6 +91,7 @@ class TrialResult:
     aborts: int
     duration_s: float
     drops: dict[str, dict[str, int]]
+    rates_hz: dict[str, dict[str, float]]  # per service, from its last health message
     out_dir: str
 
     def summary(self) -> str:
@@ -311,7 +312,7 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
         dist_to_area_centre_m=None if centre is None else float(np.hypot(td_xy[0] - centre[0], td_xy[1] - centre[1])),
         area_centre_world=None if centre is None else [round(centre[0], 3), round(centre[1], 3)],
         any_safe_site_exists=bool(safemap.safe.any()), aborts=aborts, duration_s=round(duration, 1), drops=drops,
-        out_dir=str(out))
+        rates_hz={k: {t: round(v, 2) for t, v in h.rates_hz.items()} for k, h in health.items()}, out_dir=str(out))
 
 
 def _picture(out: Path, opts: TrialOptions, w: _Watch, res: TrialResult, px_per_m: float = 4.0, half_m: float = 60.0) -> None:
