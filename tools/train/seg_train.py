@@ -600,33 +600,38 @@ def train(
     return card
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.train.seg_train", description=__doc__.split("\n")[0])
+def training_cli(prog: str, description: str, argv: list[str] | None) -> argparse.Namespace:
+    """The command line shared by the training tools (config, --out, --resume, --set, --max-iters);
+    sets up logging."""
+    p = argparse.ArgumentParser(prog=prog, description=description)
     p.add_argument("config", type=Path, help="training config TOML")
     p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<experiment>)")
-    p.add_argument(
-        "--resume",
-        nargs="?",
-        const="auto",
-        default=None,
-        help="checkpoint to resume (default <out>/checkpoints/last.pt)",
-    )
+    p.add_argument("--resume", nargs="?", const="auto", default=None,
+                   help="checkpoint to resume (default <out>/checkpoints/last.pt)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
     p.add_argument("--max-iters", type=int, default=None, help="stop after this many iterations (smoke runs)")
     p.add_argument("--log-level", default="INFO")
     args = p.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return args
+
+
+def resume_path(out: Path, resume: str | None) -> Path | None:
+    """The checkpoint --resume names ("auto": <out>/checkpoints/last.pt); ConfigError if missing."""
+    if resume is None:
+        return None
+    path = out / "checkpoints" / "last.pt" if resume == "auto" else Path(resume)
+    if not path.is_file():
+        raise ConfigError(f"--resume: checkpoint not found: {path}")
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = training_cli("python -m tools.train.seg_train", __doc__.split("\n")[0], argv)
     try:
         cfg = load_config(args.config, args.overrides)
         out = args.out or Path("runs") / cfg.experiment
-        resume = None
-        if args.resume is not None:
-            resume = out / "checkpoints" / "last.pt" if args.resume == "auto" else Path(args.resume)
-            if not resume.is_file():
-                raise ConfigError(f"--resume: checkpoint not found: {resume}")
-        card = train(cfg, out, resume=resume, max_iters=args.max_iters)
+        card = train(cfg, out, resume=resume_path(out, args.resume), max_iters=args.max_iters)
     except (ConfigError, ds.DatasetError) as e:
         logger.error("%s", e)
         return 2

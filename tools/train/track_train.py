@@ -24,7 +24,6 @@ sees the same pairs).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import datetime as _dt
 import json
@@ -43,7 +42,16 @@ from torch.utils.data import DataLoader, Sampler
 
 from tools.train import siammask as sm
 from tools.train import track_data as td
-from tools.train.seg_train import ConfigError, _from_dict, git_commit, lr_at, machine_info, save_checkpoint
+from tools.train.seg_train import (
+    ConfigError,
+    _from_dict,
+    git_commit,
+    lr_at,
+    machine_info,
+    resume_path,
+    save_checkpoint,
+    training_cli,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -460,32 +468,11 @@ def train(
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.train.track_train", description=__doc__.split("\n")[0])
-    p.add_argument("config", type=Path, help="training config TOML")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default runs/<experiment>)")
-    p.add_argument(
-        "--resume",
-        nargs="?",
-        const="auto",
-        default=None,
-        help="checkpoint to resume (default <out>/checkpoints/last.pt)",
-    )
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    p.add_argument("--max-iters", type=int, default=None, help="stop after this many iterations (smoke runs)")
-    p.add_argument("--log-level", default="INFO")
-    args = p.parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
+    args = training_cli("python -m tools.train.track_train", __doc__.split("\n")[0], argv)
     try:
         cfg = load_config(args.config, args.overrides)
         out = args.out or Path("runs") / cfg.experiment
-        resume = None
-        if args.resume is not None:
-            resume = out / "checkpoints" / "last.pt" if args.resume == "auto" else Path(args.resume)
-            if not resume.is_file():
-                raise ConfigError(f"--resume: checkpoint not found: {resume}")
-        card = train(cfg, out, resume=resume, max_iters=args.max_iters)
+        card = train(cfg, out, resume=resume_path(out, args.resume), max_iters=args.max_iters)
     except (ConfigError, td.TrackDatasetError) as e:
         logger.error("%s", e)
         return 2
