@@ -199,7 +199,7 @@ class Candidates(Message):
     candidates: list[Candidate]
 
 
-@message("track")
+@message("track", 2)
 class Track(Message):
     """Tracker output for one frame. Boxes only meaningful when state == TRACKING."""
 
@@ -216,6 +216,11 @@ class Track(Message):
     reacquired: bool
     width: int
     height: int
+    # the target minus the camera's nadir point on the ground, map (ENU) x/y axes, with the camera
+    # attitude at capture (flight/telemetry nearest stamp_ns, calibration extrinsics) taken out;
+    # None when vision has no attitude or no calibration. A tilted camera sees the ground off-axis:
+    # at 30 m, 5 deg of pitch moves offset_m by 2.6 m; this does not.
+    ground_offset_map_m: Annotated[np.ndarray, Arr(F8, (2,))] | None = None
 
 
 @message("preview")
@@ -289,20 +294,26 @@ class LandingSite(Message):
     edge_distance_m: float
 
 
-@message("landing_sites")
+@message("landing_sites", 2)
 class LandingSites(Message):
+    """Top sites, best first; and the re-test of the site flight is landing on (its FlightState
+    target), whatever its rank: `target` is None with `target_reason` when it no longer passes."""
+
     stamp_ns: int
     map_stamp_ns: int
     sites: list[LandingSite]
     rejected: dict[str, int]
     no_site_reason: str | None
     n_map_points: int
+    target_query_m: Annotated[np.ndarray, Arr(F8, (3,))] | None = None  # the FlightState target tested
+    target: LandingSite | None = None
+    target_reason: str | None = None
 
 
 # ---- flight ---------------------------------------------------------------------------------
 
 
-@message("flight_state")
+@message("flight_state", 2)
 class FlightState(Message):
     stamp_ns: int
     phase: Annotated[str, OneOf(*PHASES)]
@@ -312,6 +323,7 @@ class FlightState(Message):
     mission_time_s: float
     target_m: Annotated[np.ndarray, Arr(F8, (3,))] | None
     awaiting_approval: bool = False
+    target_class_id: int | None = None  # terrain class of the target site (FINAL, SELECT)
 
 
 @message("telemetry")

@@ -36,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence, Union
 
@@ -122,17 +123,21 @@ class MissionConfig:
     # final
     final_xy_gain_per_s: float = 0.8
     final_max_xy_speed_m_s: float = 1.5
-    final_xy_tolerance_m: float = 0.5  # descend only while this close over the site
+    final_xy_tolerance_m: float = 0.5  # descend only while this close over the site ...
+    land_xy_tolerance_m: float = 0.08  # ... narrowing to this at the handover height (and to hand over)
     descent_fast_m_s: float = 1.2
     descent_slow_m_s: float = 0.3
     descent_fast_height_m: float = 8.0  # full speed above, slow below descent_slow_height_m
     descent_slow_height_m: float = 2.5
     land_handover_height_m: float = 0.8  # below: Land (the autopilot touches down)
     site_match_radius_m: float = 1.0
-    site_score_drop_ratio: float = 0.5  # abort when score < ratio * score at selection
+    # abort when score < ratio * score at selection; 0: off. Off by default: the score (eq. 5) is
+    # a product of three floored reciprocals, and on safe ground it moves 2-3x as the map refines
+    # (closed loop: 3.8e5 -> 1.8e5 on a pad); validity is mapping's hard tests, re-run on the site.
+    site_score_drop_ratio: float = 0.0
     site_miss_limit: int = 2  # consecutive landing_sites without the site -> abort
     site_clear_radius_m: float = 2.0  # hazards closer than this (+ their radius) -> abort
-    odometry_max_age_s: float = 0.5
+    odometry_max_age_s: float = 1.0  # FINAL flies on telemetry corrected by the last odometry
     odometry_lost_timeout_s: float = 3.0
     # health and failsafes
     telemetry_max_age_s: float = 1.0
@@ -192,6 +197,8 @@ class MissionConfig:
             )
         if not self.battery_critical <= self.battery_low <= 1.0:
             raise MissionConfigError("mission.battery_critical/battery_low: need critical <= low <= 1")
+        if not 0 < self.land_xy_tolerance_m <= self.final_xy_tolerance_m:
+            raise MissionConfigError("mission.land_xy_tolerance_m: need 0 < land_xy_tolerance_m <= final_xy_tolerance_m")
         if self.site_miss_limit < 1 or self.max_search_rounds < 1:
             raise MissionConfigError("mission.site_miss_limit/max_search_rounds: must be >= 1")
 
@@ -259,6 +266,7 @@ class Odometry:
     position_map: np.ndarray
     yaw_rad: float
     degenerate: bool = False
+    captured_s: float | None = None  # when the sweep was taken (mission clock); None: now_s
 
 
 @dataclass(frozen=True)
@@ -300,6 +308,10 @@ class Track:
     reacquired: bool = False
     score: float = 0.0
     request_id: int | None = None
+    # tilt-free ground offset, map x/y (vision's ground_offset_map_m), and when the frame was
+    # taken (mission clock): the target is then a fixed ground point, whatever the latency
+    offset_map: np.ndarray | None = None
+    captured_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -319,6 +331,10 @@ class LandingSites:
     rejected: dict[str, int] = field(default_factory=dict)
     no_site_reason: str | None = None
     n_map_points: int = 0
+    # mapping's re-test of the site being landed on (the flight/state target it was given):
+    target_query: np.ndarray | None = None  # (3,) map, the target mapping tested
+    target: Site | None = None  # the passing candidate nearest to it; None: it failed
+    target_reason: str | None = None  # the failed test when target is None
 
 
 @dataclass(frozen=True)
@@ -469,11 +485,25 @@ class MissionState:
     link_ok: bool
     hold_kind: str | None
     rejected_inputs: dict[str, int]
+    target_class_id: int | None = None
 
 
 # --------------------------------------------------------------------------------------------
 # Helpers
 # --------------------------------------------------------------------------------------------
+
+
+def final_xy_tolerance_m(height_m: float, cfg: MissionConfig) -> float:
+    """How far off the site (m, horizontal) FINAL may be and still descend at ``height_m``:
+    final_xy_tolerance_m from descent_slow_height_m up, narrowing linearly to
+    land_xy_tolerance_m at land_handover_height_m and below."""
+    lo, hi = cfg.land_handover_height_m, cfg.descent_slow_height_m
+    if height_m >= hi:
+        return cfg.final_xy_tolerance_m
+    if height_m <= lo or hi <= lo:
+        return cfg.land_xy_tolerance_m
+    a = (height_m - lo) / (hi - lo)
+    return cfg.land_xy_tolerance_m + a * (cfg.final_xy_tolerance_m - cfg.land_xy_tolerance_m)
 
 
 def descent_speed_m_s(height_m: float, cfg: MissionConfig) -> float:
@@ -553,6 +583,7 @@ class Mission:
         self.rejected_inputs: dict[str, int] = {}
         # knowledge
         self._tel: Telemetry | None = None
+        self._pos_hist: deque[tuple[float, np.ndarray]] = deque(maxlen=100)  # (now_s, position_map)
         self._home_z: float | None = None
         self._odom: Odometry | None = None
         self._cands: Candidates | None = None
@@ -597,11 +628,11 @@ class Mission:
         return self._now if self._now is not None else 0.0
 
     def state(self) -> MissionState:
-        target = None
+        target, target_class = None, None
         if self.phase == FINAL and self._site is not None:
-            target = self._site.position.copy()
+            target, target_class = self._site.position.copy(), self._site.class_id
         elif self.phase == SELECT and self._proposed is not None:
-            target = self._proposed.position.copy()
+            target, target_class = self._proposed.position.copy(), self._proposed.class_id
         return MissionState(
             phase=self.phase,
             previous_phase=self.previous_phase,
@@ -609,6 +640,7 @@ class Mission:
             phase_time_s=self.now_s - self._phase_since,
             mission_time_s=0.0 if self._t_start is None else self.now_s - self._t_start,
             target_map=target,
+            target_class_id=target_class,
             awaiting_approval=self._awaiting,
             search_round=self._search_round,
             link_ok=self.link_ok,
@@ -707,6 +739,14 @@ class Mission:
     def _fresh(self, ev, max_age_s: float) -> bool:
         return ev is not None and self.now_s - ev.now_s <= max_age_s
 
+    def _final_pos(self) -> np.ndarray:
+        """Position (3,) in the map (LIO) frame now: the autopilot's estimate, which is frequent
+        and fresh, moved by the LIO-minus-autopilot offset at the last sweep's capture time."""
+        o = self._odom
+        if self._tel is None or not self._pos_hist:
+            return o.position_map
+        return self._pos() + (o.position_map - self._pos_at(o.captured_s if o.captured_s is not None else o.now_s))
+
     def _odom_ok(self) -> bool:
         return self._fresh(self._odom, self.cfg.odometry_max_age_s) and not self._odom.degenerate
 
@@ -725,6 +765,20 @@ class Mission:
         if step is not None:
             step(self)
 
+    def _pos_at(self, t_s: float | None) -> np.ndarray:
+        """The vehicle position (3,) at mission time t_s, from the telemetry history."""
+        h = self._pos_hist
+        if t_s is None or not h:
+            return self._pos()
+        if t_s <= h[0][0]:
+            return h[0][1]
+        items = list(h)
+        for (t0, p0), (t1, p1) in zip(reversed(items[:-1]), reversed(items[1:]), strict=True):
+            if t0 <= t_s:
+                a = 0.0 if t1 <= t0 else min(1.0, (t_s - t0) / (t1 - t0))
+                return p0 + a * (p1 - p0)
+        return h[-1][1]
+
     def _on_telemetry(self, ev: Telemetry) -> None:
         pos = _vec(ev.position_map, 3, "telemetry.position_map")
         vel = _vec(ev.velocity_map, 3, "telemetry.velocity_map")
@@ -735,6 +789,7 @@ class Mission:
             batt = None
         ev = dataclasses.replace(ev, position_map=pos, velocity_map=vel, battery=batt)
         self._tel = ev
+        self._pos_hist.append((ev.now_s, pos))
         if self._home_z is None:
             # home ground: where it sits at start; airborne at start: the map origin is the ground
             self._home_z = float(pos[2]) if (ev.landed or not ev.in_air) else 0.0
@@ -768,6 +823,11 @@ class Mission:
             return  # an answer to an older request
         if ev.state == "TRACKING" and (ev.offset_m is None or not _finite(ev.offset_m)):
             raise MissionInputError("track.offset_m: TRACKING without a finite ground offset")
+        if ev.offset_map is not None and not (np.asarray(ev.offset_map).shape == (2,) and _finite(ev.offset_map)):
+            self._reject("track", f"track.offset_map {ev.offset_map} is not a finite 2-vector; camera offset used")
+            ev = dataclasses.replace(ev, offset_map=None)
+        if ev.captured_s is not None and not (math.isfinite(ev.captured_s) and ev.captured_s <= ev.now_s):
+            ev = dataclasses.replace(ev, captured_s=None)
         self._track = ev
         if ev.state == "TRACKING":
             self._tracking = True
@@ -784,12 +844,23 @@ class Mission:
                 self._reject("site", f"site with bad position/score {s.position}, {s.score}")
                 continue
             sites.append(dataclasses.replace(s, position=np.asarray(s.position, dtype=float)))
-        self._sites = dataclasses.replace(ev, sites=tuple(sites))
+        target, query = ev.target, ev.target_query
+        if query is not None and not (np.asarray(query).shape == (3,) and _finite(query)):
+            self._reject("site", f"landing_sites target query {query} is not a finite 3-vector")
+            target, query = None, None
+        if target is not None and not (np.asarray(target.position).shape == (3,) and _finite(target.position,
+                                                                                             [target.score])):
+            self._reject("site", f"landing_sites target with bad position/score {target.position}, {target.score}")
+            target, query = None, None
+        if target is not None:
+            target = dataclasses.replace(target, position=np.asarray(target.position, dtype=float))
+        self._sites = dataclasses.replace(ev, sites=tuple(sites), target=target,
+                                          target_query=None if query is None else np.asarray(query, dtype=float))
         best = self._best_site(sites)
         if best is not None:
             self._best_known = best
         if self.phase == FINAL and self._site is not None and not self._final_blind and self.link_ok:
-            self._recheck_site(sites)
+            self._recheck_site(self._sites)
 
     def _on_hazard(self, ev: Hazard) -> None:
         pos = _vec(ev.position, 3, "hazard.position")
@@ -1029,22 +1100,34 @@ class Mission:
         ok = [s for s in sites if s.score >= self.cfg.min_site_score and not self._excluded(s)]
         return max(ok, key=lambda s: s.score) if ok else None
 
-    def _recheck_site(self, sites) -> None:
+    def _recheck_site(self, ev: LandingSites) -> None:
+        """Is the site being landed on still valid? Mapping re-tests it by name when it was told
+        the target (flight/state); otherwise it must still be among the listed sites."""
         tgt = self._site.position
-        near = [(float(np.linalg.norm(s.position[:2] - tgt[:2])), s) for s in sites]
-        near = [(d, s) for d, s in near if d <= self.cfg.site_match_radius_m]
-        if not near:
+        r = self.cfg.site_match_radius_m
+        if ev.target_query is not None and float(np.linalg.norm(ev.target_query[:2] - tgt[:2])) <= r:
+            if ev.target is None:
+                self._site_misses += 1
+                if self._site_misses >= self.cfg.site_miss_limit:
+                    self._abort_final(f"site failed the re-test: {ev.target_reason or 'unknown'} "
+                                      f"({self._site_misses} updates)")
+                return
+            match = ev.target if float(np.linalg.norm(ev.target.position[:2] - tgt[:2])) <= r else None
+        else:
+            near = [(float(np.linalg.norm(s.position[:2] - tgt[:2])), s) for s in ev.sites]
+            near = [(d, s) for d, s in near if d <= r]
+            match = min(near, key=lambda t: t[0])[1] if near else None
+        if match is None:
             self._site_misses += 1
             if self._site_misses >= self.cfg.site_miss_limit:
                 self._abort_final(f"site no longer in landing_sites ({self._site_misses} updates)")
             return
         self._site_misses = 0
-        _, s = min(near, key=lambda t: t[0])
-        if s.score < self.cfg.site_score_drop_ratio * self._site_score0:
-            self._abort_final(f"site score fell from {self._site_score0:.3g} to {s.score:.3g}")
+        if self.cfg.site_score_drop_ratio > 0 and match.score < self.cfg.site_score_drop_ratio * self._site_score0:
+            self._abort_final(f"site score fell from {self._site_score0:.3g} to {match.score:.3g}")
             return
         yaw = self._site.yaw_rad
-        self._site = dataclasses.replace(s, yaw_rad=yaw)  # refined position, same landing yaw
+        self._site = dataclasses.replace(match, yaw_rad=yaw)  # refined position, same landing yaw
 
     # ---- phase entries ----------------------------------------------------------------------
 
@@ -1266,8 +1349,12 @@ class Mission:
         if tr is None or tr.state != "TRACKING" or not self._fresh(tr, c.track_max_age_s):
             self._velocity(np.zeros(3), self._approach_yaw)  # wait for the tracker, hovering
             return
-        off_map = camera_offset_to_map(tr.offset_m, self._yaw(), self._R_cam)
-        self._target_ground_xy = self._pos()[:2] + off_map
+        if tr.offset_map is not None:  # a fixed ground point: latency and tilt taken out
+            self._target_ground_xy = self._pos_at(tr.captured_s)[:2] + np.asarray(tr.offset_map, float)
+            off_map = self._target_ground_xy - self._pos()[:2]
+        else:  # nadir approximation, as of now
+            off_map = camera_offset_to_map(tr.offset_m, self._yaw(), self._R_cam)
+            self._target_ground_xy = self._pos()[:2] + off_map
         v_xy = clip_norm(c.approach_gain_per_s * off_map, c.approach_max_xy_speed_m_s)
         err = float(np.linalg.norm(off_map))
         h = self._height()
@@ -1333,12 +1420,12 @@ class Mission:
             self._velocity(np.zeros(3), self._site.yaw_rad)
             return
         self._odom_bad_since = None
-        p = self._odom.position_map
+        p = self._final_pos()
         err = self._site.position[:2] - p[:2]
         dist = float(np.linalg.norm(err))
         h = float(p[2] - self._site.position[2])
         v_xy = clip_norm(c.final_xy_gain_per_s * err, c.final_max_xy_speed_m_s)
-        if dist <= c.final_xy_tolerance_m:
+        if dist <= final_xy_tolerance_m(h, c):
             if h <= c.land_handover_height_m:
                 self._handover = True
                 self._notice("info", f"handing touchdown to the autopilot at {h:.2f} m, {dist:.2f} m off")

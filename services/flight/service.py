@@ -25,11 +25,25 @@ from pydantic import Field, model_validator
 
 from services.runtime import Bus, Fifo, LivelinessWatcher, Service, ServiceConfig
 from shared_schema import messages as msg
-from shared_schema.keys import (FLIGHT_STATE, FLIGHT_TELEMETRY, FLIGHT_TRACK_REQUEST, MAPPING_ODOMETRY, MAPPING_SITES,
-                                VISION_CANDIDATES, VISION_TRACK)
+from shared_schema.keys import (
+    FLIGHT_STATE,
+    FLIGHT_TELEMETRY,
+    FLIGHT_TRACK_REQUEST,
+    MAPPING_ODOMETRY,
+    MAPPING_SITES,
+    VISION_CANDIDATES,
+    VISION_TRACK,
+)
 
 from . import mission as mi
-from .vehicle import VehicleAdapter, VehicleConfig, VehicleLimits, VehicleLinkError, execute, to_mission_telemetry
+from .vehicle import (
+    VehicleAdapter,
+    VehicleConfig,
+    VehicleLimits,
+    VehicleLinkError,
+    execute,
+    to_mission_telemetry,
+)
 
 log = logging.getLogger(__name__)
 
@@ -170,19 +184,28 @@ class FlightService(Service):
                                            longitude_deg=m.longitude_deg, altitude_amsl_m=m.altitude_amsl_m))
             return to_mission_telemetry(m, now)
         if kind == "odometry":
-            return mi.Odometry(now, np.asarray(m.position_m, float), _yaw_from_quat(m.quat_xyzw), m.degenerate)
+            age_s = min(max((time.time_ns() - m.stamp_ns) / 1e9, 0.0), 2.0)  # sweep to now (wall clocks)
+            return mi.Odometry(now, np.asarray(m.position_m, float), _yaw_from_quat(m.quat_xyzw), m.degenerate,
+                               captured_s=now - age_s)
         if kind == "candidates":
             return mi.Candidates(now, m.seq, m.width, m.height, [
                 mi.CandidateInfo(id=c.id, class_id=c.class_id, area_px=c.area_px, area_m2=c.area_m2,
                                  centroid_px=np.asarray(c.centroid_px, float), bbox_xywh=np.asarray(c.bbox_xywh, float))
                 for c in m.candidates], altitude_m=m.altitude_m)
         if kind == "track":
+            age_s = min(max((time.time_ns() - m.stamp_ns) / 1e9, 0.0), 2.0)  # capture to now (wall clocks)
             return mi.Track(now, m.state, None if m.offset_m is None else np.asarray(m.offset_m, float),
                             None if m.offset_px is None else np.asarray(m.offset_px, float), m.reacquired, m.score,
-                            m.request_id)
+                            m.request_id,
+                            offset_map=None if m.ground_offset_map_m is None else np.asarray(m.ground_offset_map_m, float),
+                            captured_s=now - age_s)
         if kind == "sites":
-            return mi.LandingSites(now, [mi.Site(np.asarray(s.position_m, float), s.score, s.yaw_rad, s.class_id)
-                                         for s in m.sites], dict(m.rejected), m.no_site_reason, m.n_map_points)
+            def site(s: msg.LandingSite) -> mi.Site:
+                return mi.Site(np.asarray(s.position_m, float), s.score, s.yaw_rad, s.class_id)
+
+            return mi.LandingSites(now, [site(s) for s in m.sites], dict(m.rejected), m.no_site_reason, m.n_map_points,
+                                   target_query=None if m.target_query_m is None else np.asarray(m.target_query_m, float),
+                                   target=None if m.target is None else site(m.target), target_reason=m.target_reason)
         if kind == "operator":
             log.info("operator %s: %s (request %d)", m.operator, m.command, m.request_id)
             return mi.OperatorCommand(now, m.command)
@@ -218,7 +241,8 @@ class FlightService(Service):
         self.pub_state.put(msg.FlightState(
             stamp_ns=time.time_ns(), phase=st.phase, previous_phase=st.previous_phase, reason=st.reason or "",
             phase_time_s=float(st.phase_time_s), mission_time_s=float(st.mission_time_s),
-            target_m=None if target is None else np.asarray(target, float), awaiting_approval=bool(st.awaiting_approval)))
+            target_m=None if target is None else np.asarray(target, float), awaiting_approval=bool(st.awaiting_approval),
+            target_class_id=None if target is None else st.target_class_id))
 
     def health_state(self) -> str:
         return "ok" if self.vehicle is not None and self.vehicle.link_ok else "degraded"

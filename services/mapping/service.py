@@ -6,7 +6,8 @@ Per sweep:
 3. label the deskewed points with the mask nearest in time (camera pose interpolated to the
    mask's capture time) and add them to the semantic voxel map;
 and, on a worker thread so a search never stalls odometry:
-4. at `sites.rate_hz`, search the semantic map for landing sites -> `mapping/landing_sites`;
+4. at `sites.rate_hz`, search the semantic map for landing sites -> `mapping/landing_sites`,
+   re-testing the site flight is landing on (the `flight/state` target) whatever its rank;
 5. at `snapshot.rate_hz`, publish a downsampled semantic map -> `mapping/map`.
 """
 
@@ -24,8 +25,17 @@ from pydantic import Field, model_validator
 from services.runtime import Bus, Fifo, Service, ServiceConfig, StrictModel
 from services.runtime.calibration import Calibration, load_calibration
 from shared_schema import messages as msg
-from shared_schema.keys import (FLIGHT_TELEMETRY, IMU, LIDAR_POINTS, MAPPING_MAP, MAPPING_ODOMETRY, MAPPING_SITES,
-                                VISION_MASK)
+from shared_schema.classes import NUM_CLASSES
+from shared_schema.keys import (
+    FLIGHT_STATE,
+    FLIGHT_TELEMETRY,
+    IMU,
+    LIDAR_POINTS,
+    MAPPING_MAP,
+    MAPPING_ODOMETRY,
+    MAPPING_SITES,
+    VISION_MASK,
+)
 
 from .fusion import SemanticVoxelMap, label_points
 from .lio.pipeline import LioConfig, LioPipeline
@@ -70,6 +80,10 @@ class SitesSettings(StrictModel):
     # SiteSearchConfig fields; 20 sites so the flight service's re-check finds its site in every
     # update (with 5, a site that slips to 6th as the map grows reads as gone and aborts FINAL)
     search: dict[str, Any] = Field(default_factory=lambda: {"top_k": 20})
+    # the site flight is landing on (flight/state target) is re-tested in every search, whatever
+    # its rank: the passing candidate nearest to it within this radius is published as `target`
+    target_radius_m: float = Field(1.0, ge=0)
+    target_max_age_s: float = Field(2.0, gt=0)  # an older flight/state target is not tested
 
     @model_validator(mode="after")
     def _check_search(self) -> SitesSettings:
@@ -140,10 +154,14 @@ def site_message(s) -> msg.LandingSite:
                            edge_distance_m=float(s.edge_distance_m))
 
 
-def sites_message(res: SiteSearchResult, stamp_ns: int, map_stamp_ns: int) -> msg.LandingSites:
+def sites_message(res: SiteSearchResult, stamp_ns: int, map_stamp_ns: int,
+                  target_m: np.ndarray | None = None) -> msg.LandingSites:
     return msg.LandingSites(stamp_ns=stamp_ns, map_stamp_ns=map_stamp_ns, sites=[site_message(s) for s in res.sites],
                             rejected={k: int(v) for k, v in res.rejected.items()},
-                            no_site_reason=res.no_site, n_map_points=int(res.n_points))
+                            no_site_reason=res.no_site, n_map_points=int(res.n_points),
+                            target_query_m=None if target_m is None else np.asarray(target_m, float),
+                            target=None if res.target is None else site_message(res.target),
+                            target_reason=None if target_m is None else res.target_reason)
 
 
 class MappingService(Service):
@@ -169,6 +187,8 @@ class MappingService(Service):
         bus.subscribe(IMU, self.imu.put)
         bus.subscribe(VISION_MASK, self.mask_q.put)
         bus.subscribe(FLIGHT_TELEMETRY, self.telemetry.put)
+        self._flight_state: tuple[float, msg.FlightState] | None = None
+        bus.subscribe(FLIGHT_STATE, self._on_flight_state)
         bus.subscribe_raw(self.keys.gcs_command("**"), msg.OperatorCommand, self.commands.put, name="gcs/command")
         self.pub_odo = bus.publisher(MAPPING_ODOMETRY)
         self.pub_sites = bus.publisher(MAPPING_SITES)
@@ -273,6 +293,9 @@ class MappingService(Service):
                            n_features=int(res.n_features))
         self.pub_odo.put(odo)
         self._last_odo = odo
+        if res.rejected:  # the pose is not map-registered: its points would smear the site map
+            self.stats.count("sweeps_not_fused_rejected")
+            return
         self._fuse(res.points_map, res.T_map_body, int(res.stamp_ns))
 
     def _fuse(self, points_map: np.ndarray, T_map_body: np.ndarray, stamp_ns: int) -> None:
@@ -309,23 +332,45 @@ class MappingService(Service):
         lab = self.semantic.best_label()
         conf = self.semantic.confidence()
         centre = self._last_odo.position_m
+        target = self._target()
         if do_sites:
             self._next_sites = now + 1.0 / self.config.sites.rate_hz
         if do_snap:
             self._next_snapshot = now + 1.0 / self.config.snapshot.rate_hz
         self._worker_busy.set()
-        threading.Thread(target=self._work, args=(pts, lab, conf, centre, self._map_stamp_ns, do_sites, do_snap),
+        threading.Thread(target=self._work, args=(pts, lab, conf, centre, self._map_stamp_ns, do_sites, do_snap, target),
                          name="sites", daemon=True).start()
 
-    def _work(self, pts, lab, conf, centre, map_stamp_ns, do_sites, do_snap) -> None:
+    def _on_flight_state(self, m: msg.FlightState) -> None:  # bus callback: store only
+        self._flight_state = (time.monotonic(), m)
+
+    def _target(self) -> tuple[np.ndarray, int] | None:
+        """The site flight is landing on, from a recent flight/state; None when there is none."""
+        fs = self._flight_state
+        if fs is None or time.monotonic() - fs[0] > self.config.sites.target_max_age_s:
+            return None
+        m = fs[1]
+        if m.target_m is None or m.target_class_id is None or not np.all(np.isfinite(m.target_m)):
+            return None
+        if not 0 <= m.target_class_id < NUM_CLASSES:
+            self.stats.drop("flight_state_bad_target_class", f"class {m.target_class_id}")
+            return None
+        return np.asarray(m.target_m, dtype=np.float64).copy(), int(m.target_class_id)
+
+    def _work(self, pts, lab, conf, centre, map_stamp_ns, do_sites, do_snap, target=None) -> None:
         try:
             if do_sites:
                 near = np.linalg.norm(pts[:, :2] - centre[:2], axis=1) <= self.config.sites.search_radius_m
+                if target is not None:  # the target's neighbourhood is searched even when far
+                    near |= np.linalg.norm(pts[:, :2] - target[0][:2], axis=1) <= (
+                        self.config.sites.target_radius_m + self.site_config.candidate_radius_m + 1.0)
                 t0 = time.perf_counter()
-                res = search_sites(pts[near], lab[near], conf[near], self.site_config)
+                res = search_sites(pts[near], lab[near], conf[near], self.site_config, target=target,
+                                   target_radius_m=self.config.sites.target_radius_m)
                 self.stats.count("site_searches")
                 self.stats.count("site_search_ms_total", int((time.perf_counter() - t0) * 1000))
-                self.last_sites = sites_message(res, time.time_ns(), map_stamp_ns)
+                self.last_sites = sites_message(res, time.time_ns(), map_stamp_ns,
+                                                None if target is None else target[0])
                 self.pub_sites.put(self.last_sites)
             if do_snap:
                 self.pub_map.put(self._snapshot(pts, lab, conf, map_stamp_ns))

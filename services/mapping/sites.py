@@ -205,6 +205,11 @@ class SiteSearchResult:
     n_points: int = 0  # points accepted (finite)
     n_dropped_nonfinite: int = 0
     n_bad_labels: int = 0  # labels outside [-1, NUM_CLASSES), treated as unlabelled
+    # the re-evaluation of a site already chosen (search_sites' `target`): the passing
+    # candidate nearest to it, whatever the ranking; None with the reason when none passes
+    target: LandingSite | None = None
+    target_reason: str | None = None
+    grids: Any = field(default=None, repr=False)  # internal, cleared before returning
 
     @property
     def best(self) -> LandingSite | None:
@@ -710,6 +715,32 @@ def _top_sites(ev: CandidateEvaluation, class_index: int, cfg: SiteSearchConfig)
         chosen.append(int(i))
         if len(chosen) >= cfg.top_k:
             break
+    return _sites_at(ev, chosen, class_index)
+
+
+def _target_centres(xy: np.ndarray, radius_m: float, spacing_m: float) -> np.ndarray:
+    """The target itself first, then a square lattice of `spacing_m` inside `radius_m`."""
+    n = int(radius_m // spacing_m)
+    g = np.arange(-n, n + 1) * spacing_m
+    off = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
+    d = np.hypot(off[:, 0], off[:, 1])
+    off = off[(d <= radius_m) & (d > 0)]
+    off = off[np.argsort(np.hypot(off[:, 0], off[:, 1]), kind="stable")]
+    return np.vstack([xy[None, :], xy[None, :] + off])
+
+
+def _evaluate_target(clean: _Clean, grids: _MapGrids | None, target_xy: np.ndarray, class_index: int,
+                     radius_m: float, cfg: SiteSearchConfig) -> tuple[LandingSite | None, str | None]:
+    centres = _target_centres(target_xy, radius_m, cfg.candidate_spacing_m)
+    ev = _evaluate_class(clean, grids, class_index, centres, cfg, np.random.default_rng(cfg.seed))
+    ok = np.flatnonzero(ev.reason == PASSED)
+    if ok.size:  # centres are ordered by distance: the first passing one is the nearest
+        return _sites_at(ev, [int(ok[0])], class_index)[0], None
+    r = int(ev.reason[0]) if ev.reason.size else 0
+    return None, REASONS[r] if 0 <= r < len(REASONS) else "too_few_points"
+
+
+def _sites_at(ev: CandidateEvaluation, chosen: list[int], class_index: int) -> list[LandingSite]:
     return [
         LandingSite(
             position_m=tuple(float(v) for v in ev.centre_xyz[i]),
@@ -733,6 +764,8 @@ def search_sites(
     labels: np.ndarray,
     confidences: np.ndarray | None = None,
     config: SiteSearchConfig | None = None,
+    target: tuple[np.ndarray, int] | None = None,
+    target_radius_m: float = 1.0,
 ) -> SiteSearchResult:
     """Find the best landing sites, searching terrain classes in LANDING_PRIORITY order.
 
@@ -741,12 +774,31 @@ def search_sites(
         probabilities (argmax is the label, max the confidence).
     confidences: (N,) float in [0, 1], optional; points below config.min_label_confidence
         count as unlabelled.
+    target: (xy or xyz, class index) of a site already chosen (the one being landed on), or
+        None. It is re-tested whatever its rank or class priority: `result.target` is the
+        passing candidate of that class nearest to it within `target_radius_m` (the target
+        itself when it passes), else None with `result.target_reason` (its own failed test).
     Returns a SiteSearchResult: the sites of the first class in priority order that has
     any, or no site with `no_site` saying why.
     """
     cfg = config or SiteSearchConfig()
-    zero = {name: 0 for name in REASONS}
     clean = _clean(points_map, labels, confidences, cfg)
+    res = _search(clean, cfg)
+    if target is not None:
+        txy = np.asarray(target[0], dtype=np.float64).reshape(-1)[:2]
+        tcls = int(target[1])
+        if txy.shape != (2,) or not np.all(np.isfinite(txy)) or not 0 <= tcls < NUM_CLASSES:
+            raise ValueError(f"target: need a finite (x, y) and a class index, got {target!r}")
+        if res.grids is None or not (clean.labels == tcls).any():
+            res.target_reason = "too_few_points"
+        else:
+            res.target, res.target_reason = _evaluate_target(clean, res.grids, txy, tcls, target_radius_m, cfg)
+    res.grids = None
+    return res
+
+
+def _search(clean: _Clean, cfg: SiteSearchConfig) -> SiteSearchResult:
+    zero = {name: 0 for name in REASONS}
     res = SiteSearchResult(
         sites=[],
         rejected=dict(zero),
@@ -765,7 +817,7 @@ def search_sites(
     if not classes:
         res.no_site = NO_SITE_NO_LANDABLE
         return res
-    grids = _MapGrids.build(clean, cfg)
+    res.grids = grids = _MapGrids.build(clean, cfg)
     rng = np.random.default_rng(cfg.seed)
     for c in classes:
         ev = _evaluate_class(clean, grids, c, None, cfg, rng)

@@ -19,13 +19,22 @@ import numpy as np
 from pydantic import Field
 
 from services.runtime import Bus, Cached, Fifo, Service, ServiceConfig, StrictModel
-from shared_schema.classes import CLASSES, class_table_digest
-from shared_schema.keys import (FLIGHT_TELEMETRY, FLIGHT_TRACK_REQUEST, MAPPING_ODOMETRY, VISION_CANDIDATES,
-                                VISION_MASK, VISION_PREVIEW, VISION_TRACK)
+from services.runtime.calibration import load_calibration
 from shared_schema import messages as msg
+from shared_schema.classes import CLASSES, class_table_digest
+from shared_schema.keys import (
+    FLIGHT_TELEMETRY,
+    FLIGHT_TRACK_REQUEST,
+    MAPPING_ODOMETRY,
+    VISION_CANDIDATES,
+    VISION_MASK,
+    VISION_PREVIEW,
+    VISION_TRACK,
+)
 
 from .camera import CameraConfig, Frame, ZenohCameraConfig, make_camera
 from .candidates import Candidate, extract_candidates
+from .ground import AttitudeHistory, ground_offset_map
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +78,10 @@ class VisionConfig(ServiceConfig):
     preview: PreviewConfig = Field(default_factory=PreviewConfig)
     # telemetry or odometry older than this gives no altitude (areas then stay in pixels)
     altitude_max_age_s: float = Field(1.0, gt=0)
+    # extrinsics (deploy/calibration/*.toml, T_body_camera): with them and flight/telemetry's
+    # attitude, tracks carry the tilt-free ground offset (ground_offset_map_m); None: they do not
+    calibration: str | None = None
+    attitude_max_gap_s: float = Field(0.2, gt=0)  # telemetry this far from a frame's stamp is not used
 
 
 def candidate_message(c: Candidate) -> msg.Candidate:
@@ -79,7 +92,7 @@ def candidate_message(c: Candidate) -> msg.Candidate:
                          compactness=float(c.compactness), score=float(c.score))
 
 
-def track_message(res, frame: Frame, request_id: int) -> msg.Track:
+def track_message(res, frame: Frame, request_id: int, ground_offset_map_m=None) -> msg.Track:
     """A tracker result as `vision/track`; boxes only while TRACKING."""
     tracking = res.state == "TRACKING"
     rect = None
@@ -94,7 +107,8 @@ def track_message(res, frame: Frame, request_id: int) -> msg.Track:
                      state=res.state if res.state in msg.TRACK_STATES else "LOST", score=float(res.score),
                      rect=rect, bbox_xywh=arr(res.bbox_xywh), outline_px=arr(res.polygon_px, np.float32),
                      offset_px=arr(res.offset_px), offset_m=arr(res.offset_m), reacquired=bool(res.reacquired),
-                     width=frame.info.width, height=frame.info.height)
+                     width=frame.info.width, height=frame.info.height,
+                     ground_offset_map_m=arr(ground_offset_map_m))
 
 
 def overlay(frame_rgb: np.ndarray, labels: np.ndarray, width: int, cands: list[Candidate] = (),
@@ -142,7 +156,10 @@ class VisionService(Service):
         bus.subscribe(FLIGHT_TRACK_REQUEST, self.requests.put)
         self.telemetry: Cached[msg.Telemetry] = Cached()
         self.odometry: Cached[msg.Odometry] = Cached()
-        bus.subscribe(FLIGHT_TELEMETRY, self.telemetry.put)
+        self.R_body_camera = (load_calibration(cfg.calibration).matrix("T_body_camera")[:3, :3]
+                              if cfg.calibration else None)
+        self.attitude = AttitudeHistory()
+        bus.subscribe(FLIGHT_TELEMETRY, self._on_telemetry)
         bus.subscribe(MAPPING_ODOMETRY, self.odometry.put)
         self.last_candidates: msg.Candidates | None = None
         self._cand_objs: list[Candidate] = []
@@ -163,13 +180,33 @@ class VisionService(Service):
                                        **tc.options})
         return SiamTracker.from_config(cfg)
 
+    def _on_telemetry(self, m: msg.Telemetry) -> None:  # bus callback: store only
+        self.telemetry.put(m)
+        try:
+            self.attitude.add(m.stamp_ns, m.quat_xyzw)
+        except ValueError as e:
+            self.stats.drop("telemetry_bad_attitude", str(e))
+
+    def ground_offset(self, res, frame: Frame, altitude_m: float | None) -> np.ndarray | None:
+        """The track centre's tilt-free ground offset (map x/y, m), or None (see Track)."""
+        if (self.R_body_camera is None or altitude_m is None or res.state != "TRACKING"
+                or getattr(res, "center_px", None) is None or frame.info.K is None):
+            return None
+        R_map_body = self.attitude.at(frame.stamp_ns, int(self.config.attitude_max_gap_s * 1e9))
+        if R_map_body is None:
+            self.stats.count("track_without_attitude")
+            return None
+        return ground_offset_map(res.center_px, frame.info.K, R_map_body @ self.R_body_camera, altitude_m)
+
     def altitude_m(self) -> float | None:
+        """Height above the take-off ground: the autopilot's (robust: barometer and GNSS), else
+        the LIO odometry's (which can be wrong while it is degenerate or lost)."""
         max_age = int(self.config.altitude_max_age_s * 1e9)
-        odo = self.odometry.get(max_age)
-        if odo is not None:
-            return float(odo.position_m[2])
-        tel = self.telemetry.get(max_age)
-        return float(tel.position_m[2]) if tel is not None else None
+        for src in (self.telemetry, self.odometry):
+            m = src.get(max_age)
+            if m is not None and np.isfinite(m.position_m[2]) and m.position_m[2] > 0:
+                return float(m.position_m[2])
+        return None
 
     def step(self, timeout_s: float) -> None:
         self._handle_requests()
@@ -258,7 +295,7 @@ class VisionService(Service):
             self._initialised = True
         else:
             res = self.tracker.track(frame.image_rgb, candidates=self._cand_objs, K=K, altitude_m=alt)
-        self.last_track = track_message(res, frame, req.request_id)
+        self.last_track = track_message(res, frame, req.request_id, self.ground_offset(res, frame, alt))
         self.pub_track.put(self.last_track)
         self.stats.count("tracks")
         if res.reacquired:

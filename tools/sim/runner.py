@@ -233,16 +233,28 @@ class SimService(Service):
         self.server.tick(now)
         t_phys = self.truthbuf.latest_s
         self._imu(t_phys)
+        # A slow step (the machine is busy) must not let the sensor clocks fall behind: frames
+        # and sweeps that are due together are skipped (counted) to the newest, so what the
+        # sensors show is at most one period old, never an ever-growing backlog.
+        period = 1.0 / self.scenario.camera.rate_hz
         if t_phys >= self.next_cam_s:
+            behind = int((t_phys - self.next_cam_s) // period)
+            if behind > 0:
+                self.stats.count("camera_frames_skipped", behind)
+                self.next_cam_s += behind * period
             self._camera_job(self.next_cam_s)
-            self.next_cam_s += 1.0 / self.scenario.camera.rate_hz
+            self.next_cam_s += period
         period = 1.0 / self.scenario.lidar.rate_hz
         if t_phys >= self.next_sweep_s + period:
+            behind = int((t_phys - self.next_sweep_s - period) // period)
+            if behind > 0:
+                self.stats.count("lidar_sweeps_skipped", behind)
+                self.next_sweep_s += behind * period
             self._lidar_job(self.next_sweep_s)
             self.next_sweep_s += period
         if t_phys >= self.next_truth_s:
             self._truth()
-            self.next_truth_s += 1.0 / self.config.truth_rate_hz
+            self.next_truth_s = max(self.next_truth_s + 1.0 / self.config.truth_rate_hz, t_phys)
         self._touchdowns()
         self.stop_event.wait(timeout_s)
 

@@ -92,6 +92,18 @@ def _error(x: NavState, ref: NavState) -> np.ndarray:
     )
 
 
+def _prior_only_update(pred: NavState, Pinv: np.ndarray, prior: PosePrior) -> tuple[NavState, np.ndarray]:
+    """One Kalman update of the predicted state with the external pose alone (all 6 axes)."""
+    e = np.concatenate([so3_log(pred.R_map_body @ prior.R_map_body.T), pred.p_map_m - prior.p_map_m])
+    A = Pinv.copy()
+    A[:6, :6] += prior.information
+    b = np.zeros(A.shape[0])
+    b[:6] = -(prior.information @ e)
+    x = pred.boxplus(np.linalg.solve(A, b))
+    P = np.linalg.inv(A)
+    return x, 0.5 * (P + P.T)
+
+
 def iterated_update(
     pred: NavState,
     P_pred: np.ndarray,
@@ -180,12 +192,18 @@ def iterated_update(
         np.linalg.norm(corr[3:6]) > cfg.max_correction_m or np.linalg.norm(corr[0:3]) > cfg.max_correction_rad
     )
     if rejected:
+        # The map match is not believed. Keeping the bare IMU prediction would let an IMU-only
+        # drift run away for good (every later match is then "too large" as well); the external
+        # pose, when there is one, is fused on all six axes instead and pulls the state back.
         logger.warning(
-            "registration correction too large (%.2f m, %.3f rad): kept the IMU prediction",
+            "registration correction too large (%.2f m, %.3f rad): kept the IMU prediction%s",
             np.linalg.norm(corr[3:6]),
             np.linalg.norm(corr[0:3]),
+            " fused with the external pose" if prior is not None else "",
         )
         x, P = pred.copy(), P_pred.copy()
+        if prior is not None:
+            x, P = _prior_only_update(pred, Pinv, prior)
         deg = np.ones(6, bool)
         Qd_s = np.eye(6)
     axes = tuple(AXIS_NAMES[i] for i in range(6) if Qd_s[i, i] > 0.5) if np.any(deg) else ()

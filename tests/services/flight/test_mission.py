@@ -447,6 +447,84 @@ def test_approach_ignores_tracks_of_other_requests_and_hovers_without_track():
     assert r.phase == M.APPROACH, "a LOST of another request is not ours"
 
 
+def test_approach_on_late_tilt_free_tracks_flies_to_the_ground_point():
+    # Tracks arrive 0.8 s after their frame, with the ground offset in map axes as of the capture
+    # (vision's ground_offset_map_m): the mission adds it to where the vehicle was then, so the
+    # target is a fixed ground point and the approach centres on it without overshoot.
+    lag = 0.8
+    r = Scenario(target=(12.0, -6.0))
+    r.track_state = None  # replaced by the late tracks below
+    hist: list[tuple[float, np.ndarray]] = []
+
+    def late_track(r):
+        hist.append((r.t, r.vehicle.pos.copy()))
+        m = r.mission
+        if m._request_id == 0 or r.t < lag:
+            return None
+        t_cap = r.t - lag
+        p_cap = min(hist, key=lambda tp: abs(tp[0] - t_cap))[1]
+        off_cam = R_BODYXY_CAMXY_NADIR.T @ (rot2(-r.vehicle.yaw) @ (r.target - p_cap[:2]))  # as of the capture
+        return M.Track(r.t, "TRACKING", off_cam, request_id=m._request_id,
+                       offset_map=r.target - p_cap[:2], captured_s=t_cap)
+
+    r.periodic.insert(0, late_track)
+    r.to_phase(M.APPROACH)
+    dists = []
+    while r.phase == M.APPROACH:
+        r.tick()
+        if r.mission._target_ground_xy is not None and r.mission._track.offset_map is not None:
+            np.testing.assert_allclose(r.mission._target_ground_xy, r.target, atol=0.1)
+        dists.append(float(np.linalg.norm(r.vehicle.pos[:2] - r.target)))
+        assert r.t < 120, "APPROACH did not centre"
+    assert r.phase == M.MAP, r.mission.reason
+    d = np.array(dists)
+    first_close = int(np.argmax(d < 0.5))
+    assert d[first_close:].max() < 0.8, f"overshoot after centring: {d[first_close:].max():.2f} m"
+
+
+def test_final_flies_on_telemetry_corrected_by_late_sparse_odometry():
+    # Odometry at 2 Hz, 0.4 s late, in a LIO frame 3 m off the autopilot's: FINAL still hands over
+    # within land_xy_tolerance_m of the site in the LIO frame, and never descends low while off.
+    r = Scenario(odom_offset=(3.0, -2.0, 0.0))
+    r.to_phase(M.FINAL)
+    r.odom = False
+    hist: list[tuple[float, np.ndarray]] = []
+
+    def late_odom(r):
+        hist.append((r.t, r.vehicle.pos.copy()))
+        if int(round(r.t * 10)) % 5:
+            return None
+        t_cap = r.t - 0.4
+        p_cap = min(hist, key=lambda tp: abs(tp[0] - t_cap))[1]
+        return M.Odometry(r.t, p_cap + r.odom_offset, r.vehicle.yaw, captured_s=t_cap)
+
+    r.periodic.insert(0, late_odom)
+    shifted = False
+    while r.phase == M.FINAL and not r.of(M.Land):
+        out = r.tick()
+        target = r.mission._site.position
+        lio = r.vehicle.pos + r.odom_offset
+        if r.mission._odom is not None and r.t > 1.0:  # the estimate FINAL flies on is the LIO pose now
+            err = np.linalg.norm(r.mission._final_pos() - lio)
+            assert err < 0.05, f"FINAL's position {err:.2f} m from the LIO pose now (odometry 0.4 s late)"
+        if not shifted and lio[2] - target[2] < 1.0:
+            r.target = r.target + [0.4, 0.0]  # the map refines the site 0.4 m east, low down
+            shifted = True
+        h, off = lio[2] - target[2], float(np.linalg.norm(lio[:2] - target[:2]))
+        vz = [c.v_map[2] for c in vel_cmds(out)]
+        assert not (vz and vz[-1] < 0 and off > 0.2), f"descending at {h:.2f} m while {off:.2f} m off the site"
+        assert r.t < 300
+    assert shifted
+    lio = r.vehicle.pos + r.odom_offset
+    off = float(np.linalg.norm(lio[:2] - target[:2]))
+    assert off <= r.cfg.land_xy_tolerance_m + 0.02, f"handed over {off:.3f} m off the site"
+    assert M.final_xy_tolerance_m(0.5, r.cfg) == r.cfg.land_xy_tolerance_m
+    assert M.final_xy_tolerance_m(10.0, r.cfg) == r.cfg.final_xy_tolerance_m
+    mid = 0.5 * (r.cfg.land_handover_height_m + r.cfg.descent_slow_height_m)
+    assert M.final_xy_tolerance_m(mid, r.cfg) == pytest.approx(0.5 * (r.cfg.land_xy_tolerance_m
+                                                                      + r.cfg.final_xy_tolerance_m))
+
+
 def test_full_flight_phases_and_landing_on_the_lio_site():
     r = Scenario(odom_offset=(3.0, -2.0, 0.5))
     r.to_phase(M.DISARMED, max_s=300)
@@ -620,13 +698,14 @@ def _in_final_low(r: Scenario, height_m: float = 4.0) -> None:
     [
         ("vanish", "no longer in landing_sites"),
         ("score", "score fell"),
+        ("retest", "failed the re-test: slope"),
         ("moved", "no longer in landing_sites"),
         ("person", "person entered"),
         ("obstacle", "obstacle entered"),
     ],
 )
 def test_final_aborts_and_climbs_when_the_site_becomes_invalid(spoil, reason):
-    r = Scenario()
+    r = Scenario(M.MissionConfig(**FAST, site_score_drop_ratio=0.5) if spoil == "score" else None)
     alt_site = M.Site(r.site_lio() + np.array([15.0, 0.0, 0.0]), 4.0, 0.0)
     r.extra_sites = [alt_site]
     _in_final_low(r)
@@ -637,6 +716,11 @@ def test_final_aborts_and_climbs_when_the_site_becomes_invalid(spoil, reason):
     elif spoil == "score":
         r.site_score = 2.0  # from 10: below half
         r.tick()
+    elif spoil == "retest":  # still listed, but mapping's re-test of the target says it fails now
+        r.publish_sites = False
+        for _ in range(2):
+            r.send(M.LandingSites(r.t, [M.Site(r.site_lio(), 10.0), alt_site], n_map_points=5000,
+                                  target_query=r.mission._site.position.copy(), target=None, target_reason="slope"))
     elif spoil == "moved":
         r.send(M.LandingSites(r.t, [M.Site(r.site_lio() + [2.5, 0, 0], 10.0), alt_site]))
         r.send(M.LandingSites(r.t, [M.Site(r.site_lio() + [2.5, 0, 0], 10.0), alt_site]))
@@ -653,6 +737,27 @@ def test_final_aborts_and_climbs_when_the_site_becomes_invalid(spoil, reason):
     assert np.allclose(r.mission._site.position, alt_site.position), "the spoiled site is not chosen again"
 
 
+def test_final_follows_mapping_retest_of_its_site_not_the_ranking():
+    # The site drops out of the top-k (another class took priority) and its score halves: the
+    # re-test still passes it, so the landing goes on, onto the re-tested position.
+    r = Scenario()
+    _in_final_low(r)
+    r.publish_sites = False
+    moved = r.site_lio() + np.array([0.3, 0.0, 0.05])
+    for _ in range(4):
+        r.send(M.LandingSites(r.t, [M.Site(r.site_lio() + [15.0, 0, 0], 40.0)], n_map_points=5000,
+                              target_query=r.mission._site.position.copy(), target=M.Site(moved, 3.0, 0.1, 2)))
+        r.tick()
+    assert r.phase == M.FINAL, r.mission.reason
+    np.testing.assert_allclose(r.mission._site.position, moved)
+    # a re-test of some other place (a stale target) does not count for this site: the list does
+    r.send(M.LandingSites(r.t, [], n_map_points=5000, target_query=moved + [5.0, 0, 0], target=None,
+                          target_reason="slope"))
+    r.send(M.LandingSites(r.t, [], n_map_points=5000, target_query=moved + [5.0, 0, 0], target=None,
+                          target_reason="slope"))
+    assert r.phase == M.ABORTED and "no longer in landing_sites" in r.mission.reason, r.mission.reason
+
+
 def test_final_single_missing_update_or_far_hazard_does_not_abort():
     r = Scenario()
     _in_final_low(r)
@@ -663,7 +768,7 @@ def test_final_single_missing_update_or_far_hazard_does_not_abort():
 
 
 def test_final_stale_or_degenerate_odometry_holds_then_aborts():
-    r = Scenario(M.MissionConfig(**FAST, odometry_lost_timeout_s=2.0))
+    r = Scenario(M.MissionConfig(**FAST, odometry_lost_timeout_s=2.0, odometry_max_age_s=0.5))
     _in_final_low(r, 5.0)
     r.odom = False
     out = r.run(1.0)

@@ -19,8 +19,8 @@ from services.runtime.calibration import Calibration  # noqa: E402
 from services.runtime.config import dump_toml  # noqa: E402
 from shared_schema import Keys  # noqa: E402
 from shared_schema import messages as m  # noqa: E402
-from shared_schema.classes import PAVED  # noqa: E402
-from shared_schema.keys import (IMU, LIDAR_POINTS, MAPPING_MAP, MAPPING_ODOMETRY, MAPPING_SITES,  # noqa: E402
+from shared_schema.classes import GRASS, PAVED  # noqa: E402
+from shared_schema.keys import (FLIGHT_STATE, IMU, LIDAR_POINTS, MAPPING_MAP, MAPPING_ODOMETRY, MAPPING_SITES,  # noqa: E402
                                 VISION_MASK)
 
 # nadir camera: optical axis = body -z, image top = body forward
@@ -107,6 +107,27 @@ def test_descent_gives_odometry_map_and_a_site(mapping, client_settings):
         seen = snaps[-1].confidence > 0  # voxels the camera saw (its footprint is far smaller than the LiDAR's)
         assert seen.sum() > 500, f"only {seen.sum()} labelled voxels"
         assert (snaps[-1].labels[seen] == PAVED).mean() > 0.99, "labelled voxels do not carry the masks' label"
+        # the site flight lands on is re-tested by name (flight/state target), even off the list
+        pub_state = bus.publisher(FLIGHT_STATE)
+
+        def retest(target, cls):
+            fs = m.FlightState(time.time_ns(), "FINAL", "SELECT", "test", 1.0, 10.0, np.asarray(target, float),
+                               target_class_id=cls)
+            deadline = time.monotonic() + 8
+            while time.monotonic() < deadline:
+                pub_state.put(fs)
+                for ls in sites.drain():
+                    if ls.target_query_m is not None and np.allclose(ls.target_query_m, target):
+                        return ls
+                time.sleep(0.1)
+            raise AssertionError(f"no landing_sites re-testing {target}")
+
+        ls = retest(best.position_m, PAVED)
+        assert ls.target is not None, f"the best site fails its re-test: {ls.target_reason}"
+        assert np.linalg.norm(ls.target.position_m[:2] - best.position_m[:2]) <= 1.0 + 1e-9
+        assert abs(ls.target.position_m[2] - best.position_m[2]) < 0.1 and ls.target.class_id == PAVED
+        ls = retest(best.position_m, GRASS)  # no grass in this map
+        assert ls.target is None and ls.target_reason == "too_few_points"
         # reset on operator command
         s.put(keys.gcs_command("reset_map"), m.OperatorCommand(time.time_ns(), "reset_map", "test", 1).encode())
         deadline = time.monotonic() + 5

@@ -248,3 +248,38 @@ def test_config_from_dict_rejects_unknown_keys():
         SiteSearchConfig.from_dict({"footprint_radius": 0.6})
     with pytest.raises(ValueError, match="max_slope_deg"):
         SiteSearchConfig(max_slope_deg=0)
+
+
+def test_target_is_retested_whatever_its_rank_or_class():
+    # A grass site chosen earlier stays reported once a paved area (higher priority) and
+    # better-ranked sites appear: the landing is checked on the site it is flying to.
+    grass = cloud(0, 4, -3, 3, label=GRASS, seed=10)
+    paved = cloud(-6, -1, -3, 3, label=PAVED, seed=9)
+    pts, lab = merge(paved, grass)
+    cfg = SiteSearchConfig(top_k=1)
+    target = np.array([2.0, 0.3, 0.0])
+    res = search_sites(pts, lab, config=cfg, target=(target, GRASS))
+    assert res.class_index == PAVED and all(s.class_name == "paved" for s in res.sites)
+    assert res.target is not None, f"grass target not re-tested: {res.target_reason}"
+    assert res.target_reason is None and res.target.class_name == "grass"
+    np.testing.assert_allclose(res.target.position_m[:2], target[:2], atol=1e-9)  # itself passes: unchanged
+    assert abs(res.target.position_m[2]) < 0.02 and res.target.score > 0
+
+
+def test_target_moves_to_nearest_passing_candidate_or_fails_with_its_reason():
+    pts, lab = cloud(-3, 3, -3, 3, seed=1)
+    # 0.3 m inside the pad edge fails near_edge; the nearest passing centre lies inward, within 1 m
+    res = search_sites(pts, lab, target=((2.7, 0.0), PAVED), target_radius_m=1.0)
+    assert res.target is not None
+    x, y, _ = res.target.position_m
+    assert 1.5 <= x <= 2.3 + 1e-9 and abs(y) <= 1.0, f"moved to {x:.2f},{y:.2f}"
+    # a 15 deg ramp under the target: no passing candidate nearby, and the reason is its own test
+    k = math.tan(math.radians(15))
+    ramp = cloud(-3, 3, -3, 3, lambda x, y: k * x, seed=2)
+    res = search_sites(*ramp, target=((0.0, 0.0), PAVED), target_radius_m=1.0)
+    assert res.target is None and res.target_reason == "slope"
+    # the target's class has no points at all
+    res = search_sites(pts, lab, target=((0.0, 0.0), GRASS))
+    assert res.target is None and res.target_reason == "too_few_points"
+    with pytest.raises(ValueError, match="target"):
+        search_sites(pts, lab, target=((np.nan, 0.0), PAVED))

@@ -118,3 +118,36 @@ def test_time_offset_and_imu_extrinsic_are_applied():
     e = ate(np.array([r.T_map_body for r in res]), np.array(truth))
     assert e.rmse_m <= 0.05, f"ATE {e.rmse_m:.3f} m with clock offset and rotated IMU"
     assert e.rot_max_rad <= np.deg2rad(1.0), f"rotation error {np.rad2deg(e.rot_max_rad):.2f} deg"
+
+
+def test_rejected_registrations_fall_back_to_the_external_pose():
+    # Map matches are refused (max_correction_m tiny) while the IMU has a 2.5 m/s^2 lateral bias:
+    # keeping the bare IMU prediction lets it run away (and once far off, every later match is
+    # refused too: the closed loop saw km). With an external pose refused sweeps fuse it instead.
+    from services.mapping.lio.geometry import rot_to_quat_xyzw
+    from services.mapping.lio.registration import RegistrationConfig
+
+    traj = synth.Hover(z=6.0, vx=0.6, yaw_end=0.3)
+    world = synth.World([], ground=True)
+    sig = 0.3
+    rng = np.random.default_rng(7)
+
+    def prior(pipe, t_ns):  # GNSS-like position and an attitude, like the autopilot's estimate
+        R, p = traj.pose(t_ns * 1e-9)
+        cov = np.diag([sig**2] * 3 + [np.radians(2.0) ** 2] * 3)
+        pipe.add_prior(t_ns, p + sig * rng.standard_normal(3), rot_to_quat_xyzw(R), cov)
+
+    imu = dict(accel_bias=(2.0, -1.5, 0.0))
+    cfg = dict(registration=RegistrationConfig(max_correction_m=0.01))
+    pipe = LioPipeline(_config(traj, **cfg))
+    res, truth = synth.run_pipeline(pipe, world, traj, 0.3, 6.0, n_cols=400, prior_fn=prior, imu_kwargs=imu)
+    d = np.array([r.T_map_body[:3, 3] for r in res]) - np.array(truth)[:, :3, 3]
+    assert pipe.stats["registration_rejected"] >= 0.5 * len(res), "the test needs refused matches"
+    assert all(r.degenerate for r in res if r.rejected), "a refused sweep is flagged"
+    # (with the bare IMU prediction kept on refused sweeps this reaches 3.5 m)
+    assert np.max(np.linalg.norm(d, axis=1)) <= 6 * sig, f"error up to {np.max(np.linalg.norm(d, axis=1)):.2f} m"
+
+    pipe2 = LioPipeline(_config(traj, **cfg))
+    res2, truth2 = synth.run_pipeline(pipe2, world, traj, 0.3, 6.0, n_cols=400, imu_kwargs=imu)
+    d2 = np.array([r.T_map_body[:3, 3] for r in res2]) - np.array(truth2)[:, :3, 3]
+    assert np.linalg.norm(d2[-1, :2]) >= 2 * np.linalg.norm(d[-1, :2]), "the external pose made no difference"

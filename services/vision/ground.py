@@ -1,0 +1,76 @@
+"""Where a pixel lies on the ground: the camera's attitude taken out of the visual-servo offset.
+
+The tracker's `offset_m` scales the pixel offset by the altitude over the focal length, which is
+right only for a camera looking straight down. A multirotor tilts to move (5 deg of pitch at 30 m
+moves that estimate by 2.6 m, and the tilt follows the commanded velocity, so a servo loop on it
+oscillates). Here the pixel's ray is rotated by the camera attitude at capture and intersected
+with level ground `height_m` below the camera.
+
+Frames: map ENU (z up); camera optical (x right, y down, z forward); R_map_camera maps camera
+vectors to map vectors.
+"""
+
+from __future__ import annotations
+
+import bisect
+import threading
+from collections import deque
+
+import numpy as np
+
+
+def quat_xyzw_to_R(q) -> np.ndarray:
+    x, y, z, w = (float(v) for v in q)
+    n = x * x + y * y + z * z + w * w
+    if not np.isfinite(n) or n < 1e-12:
+        raise ValueError(f"quaternion {q!r} has no rotation")
+    s = 2.0 / n
+    return np.array([
+        [1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)],
+        [s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)],
+        [s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)],
+    ])
+
+
+def ground_offset_map(center_px, K, R_map_camera: np.ndarray, height_m: float,
+                      max_off_nadir_deg: float = 75.0) -> np.ndarray | None:
+    """(2,) m: the ground point seen at `center_px` minus the camera's nadir point, map x/y.
+
+    center_px: (u, v) pixel; K: 3x3 intrinsics; height_m: camera height above the ground (> 0).
+    None when the ray does not reach the ground within `max_off_nadir_deg` of straight down.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    u, v = (float(c) for c in center_px)
+    if not (np.isfinite(u) and np.isfinite(v) and np.isfinite(height_m) and height_m > 0):
+        return None
+    ray_c = np.array([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0])
+    ray_m = np.asarray(R_map_camera, dtype=np.float64) @ ray_c
+    down = -ray_m[2] / np.linalg.norm(ray_m)
+    if not down > np.cos(np.radians(max_off_nadir_deg)):
+        return None
+    return ray_m[:2] * (height_m / -ray_m[2])
+
+
+class AttitudeHistory:
+    """Recent body attitudes (stamp_ns, R_map_body) from telemetry; the one nearest a capture."""
+
+    def __init__(self, maxlen: int = 100) -> None:
+        self._lock = threading.Lock()
+        self._items: deque[tuple[int, np.ndarray]] = deque(maxlen=maxlen)
+
+    def add(self, stamp_ns: int, quat_xyzw) -> None:
+        R = quat_xyzw_to_R(quat_xyzw)  # raises on a zero or non-finite quaternion
+        with self._lock:
+            if self._items and stamp_ns < self._items[-1][0]:
+                return  # out of order: keep the history sorted
+            self._items.append((int(stamp_ns), R))
+
+    def at(self, stamp_ns: int, max_gap_ns: int) -> np.ndarray | None:
+        with self._lock:
+            items = list(self._items)
+        if not items:
+            return None
+        stamps = [t for t, _ in items]
+        i = bisect.bisect_left(stamps, stamp_ns)
+        best = min((j for j in (i - 1, i) if 0 <= j < len(items)), key=lambda j: abs(stamps[j] - stamp_ns))
+        return items[best][1] if abs(stamps[best] - stamp_ns) <= max_gap_ns else None
