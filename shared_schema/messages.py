@@ -250,7 +250,9 @@ class TrackRequest(Message):
 @message("odometry")
 class Odometry(Message):
     """Pose of `child_frame_id` (body) in `frame_id` (map), twist in map, 6x6 covariance of
-    (x y z roll pitch yaw). `degenerate_axes` lists which of those the data did not constrain."""
+    (x y z roll pitch yaw). `degenerate_axes` lists which of those the LiDAR did not constrain;
+    `degenerate` is true when some axis was held neither by the LiDAR nor by an external pose
+    (the autopilot prior): the pose is then dead reckoning on that axis."""
 
     stamp_ns: int
     frame_id: str
@@ -306,8 +308,8 @@ class LandingSites(Message):
     no_site_reason: str | None
     n_map_points: int
     target_query_m: Annotated[np.ndarray, Arr(F8, (3,))] | None = None  # the FlightState target tested
-    target: LandingSite | None = None
-    target_reason: str | None = None
+    target: LandingSite | None = None  # the passing candidate nearest the target (itself when it passes)
+    target_reason: str | None = None  # the test the target itself failed; None when it passes
 
 
 # ---- flight ---------------------------------------------------------------------------------

@@ -31,8 +31,8 @@ from services.runtime import LivelinessWatcher, ZenohSettings, open_session
 from services.runtime.config import dump_toml
 from shared_schema import Keys, decode_as
 from shared_schema import messages as msg
-from shared_schema.keys import (FLIGHT_STATE, MAPPING_MAP, MAPPING_SITES, SIM_TOUCHDOWN, SIM_TRUTH, VISION_CANDIDATES,
-                                VISION_TRACK)
+from shared_schema.keys import (FLIGHT_STATE, MAPPING_MAP, MAPPING_ODOMETRY, MAPPING_SITES, SIM_TOUCHDOWN, SIM_TRUTH,
+                                VISION_CANDIDATES, VISION_TRACK)
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +84,10 @@ class TrialResult:
     touchdown_tilt_deg: float | None
     touchdown_safe: bool | None
     touchdown_reason: str | None
-    dist_to_chosen_m: float | None
+    dist_to_chosen_m: float | None  # touchdown to the chosen site where it truly is (LIO frame aligned at SELECT)
+    dist_to_chosen_nominal_m: float | None  # same with the LIO frame taken as the start pose (adds LIO drift)
+    lio_offset_at_select_m: list[float] | None  # truth minus LIO position while the site was chosen
+    lio_offset_at_touchdown_m: list[float] | None  # same over the 3 s before touchdown (its change: LIO drift in FINAL)
     dist_to_area_centre_m: float | None
     area_centre_world: list[float] | None
     any_safe_site_exists: bool
@@ -109,11 +112,33 @@ class _Watch:
         self.lock = threading.Lock()
         self.states: list[tuple[float, msg.FlightState]] = []
         self.truth: list[np.ndarray] = []
+        self.truth_stamps: list[int] = []
+        self.odometry: list[tuple[int, np.ndarray]] = []  # (stamp_ns, LIO position)
         self.touchdowns: list[msg.SimTouchdown] = []
         self.sites: msg.LandingSites | None = None
         self.snapshot: msg.MapSnapshot | None = None
         self.candidates = 0
         self.tracks = 0
+
+    def add_truth(self, m: msg.SimTruth) -> None:
+        self.truth.append(np.asarray(m.position_m, float))
+        self.truth_stamps.append(int(m.stamp_ns))
+
+    def lio_to_world_offset(self, t0_ns: int, t1_ns: int) -> np.ndarray | None:
+        """Median (truth - LIO) position over the odometry stamped in [t0_ns, t1_ns]: where the
+        LIO map frame sat in the world then (its rotation is held to the autopilot's)."""
+        if not self.truth_stamps:
+            return None
+        ts = np.asarray(self.truth_stamps)
+        tp = np.asarray(self.truth)
+        d = []
+        for st, p in self.odometry:
+            if t0_ns <= st <= t1_ns:
+                i = int(np.clip(np.searchsorted(ts, st), 1, len(ts) - 1))
+                j = i if abs(ts[i] - st) < abs(ts[i - 1] - st) else i - 1
+                if abs(ts[j] - st) <= 100_000_000:
+                    d.append(tp[j] - p)
+        return np.median(np.asarray(d), axis=0) if d else None
 
 
 def _sub(session, key: str, cls, fn):
@@ -197,7 +222,9 @@ def run_trial(out: str | Path, opts: TrialOptions) -> TrialResult:
     try:
         subs = [
             _sub(router, keys.topic(FLIGHT_STATE), msg.FlightState, lambda m: w.states.append((time.monotonic() - t0, m))),
-            _sub(router, keys.topic(SIM_TRUTH), msg.SimTruth, lambda m: w.truth.append(np.asarray(m.position_m))),
+            _sub(router, keys.topic(SIM_TRUTH), msg.SimTruth, w.add_truth),
+            _sub(router, keys.topic(MAPPING_ODOMETRY), msg.Odometry,
+                 lambda m: w.odometry.append((m.stamp_ns, np.asarray(m.position_m, float)))),
             _sub(router, keys.topic(SIM_TOUCHDOWN), msg.SimTouchdown, w.touchdowns.append),
             _sub(router, keys.topic(MAPPING_SITES), msg.LandingSites, lambda m: setattr(w, "sites", m)),
             _sub(router, keys.topic(MAPPING_MAP), msg.MapSnapshot, lambda m: setattr(w, "snapshot", m)),
@@ -284,10 +311,13 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
         durations[pa] = durations.get(pa, 0.0) + (tb - ta)
     aborts = sum(1 for _, p, _ in phases if p == "ABORTED")
     # the site of the last FINAL: the mission's target there (LIO map frame, origin at the start pose)
-    target = None
+    target, final_start_ns, prev = None, None, None
     for _, s in w.states:
         if s.phase == "FINAL" and s.target_m is not None:
             target = np.asarray(s.target_m, float)
+            if prev != "FINAL":
+                final_start_ns = s.stamp_ns  # the last FINAL began (the site was chosen) here
+        prev = s.phase
     yaw0 = math.radians(scn.start.yaw_deg)
     c, sn = math.cos(yaw0), math.sin(yaw0)
 
@@ -295,8 +325,15 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
         z0 = float(world.height_at(scn.start.x_m, scn.start.y_m)) + 0.15
         return np.array([scn.start.x_m + c * p[0] - sn * p[1], scn.start.y_m + sn * p[0] + c * p[1], z0 + p[2]])
 
-    chosen_w = to_world(target) if target is not None else None
+    chosen_nominal = to_world(target) if target is not None else None
+    # Where the chosen site truly is: the LIO map frame sat at (truth - LIO) in the world while
+    # the site was mapped and chosen (the 10 s before FINAL). The nominal frame (the start pose)
+    # is reported too; it adds the LIO drift accumulated since take-off, which the landing does
+    # not depend on (the site and the vehicle are both in the LIO frame).
+    offset = None if final_start_ns is None else w.lio_to_world_offset(final_start_ns - 10_000_000_000, final_start_ns)
+    chosen_w = target + offset if target is not None and offset is not None else chosen_nominal
     td = w.touchdowns[-1] if w.touchdowns else None
+    off_td = None if td is None else w.lio_to_world_offset(td.stamp_ns - 3_000_000_000, td.stamp_ns)
     td_xy = np.asarray(td.position_m, float) if td is not None else None
     centre = _area_centre(safemap, float(td_xy[0]), float(td_xy[1])) if td is not None else None
     drops = {k: dict(h.drops) for k, h in health.items()}
@@ -310,6 +347,10 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
         touchdown_tilt_deg=None if td is None else math.degrees(td.tilt_rad),
         touchdown_safe=None if td is None else bool(td.safe), touchdown_reason=None if td is None else td.reason,
         dist_to_chosen_m=None if td is None or chosen_w is None else float(np.hypot(*(td_xy[:2] - chosen_w[:2]))),
+        dist_to_chosen_nominal_m=None if td is None or chosen_nominal is None else float(
+            np.hypot(*(td_xy[:2] - chosen_nominal[:2]))),
+        lio_offset_at_select_m=None if offset is None else offset.round(3).tolist(),
+        lio_offset_at_touchdown_m=None if off_td is None else off_td.round(3).tolist(),
         dist_to_area_centre_m=None if centre is None else float(np.hypot(td_xy[0] - centre[0], td_xy[1] - centre[1])),
         area_centre_world=None if centre is None else [round(centre[0], 3), round(centre[1], 3)],
         any_safe_site_exists=bool(safemap.safe.any()), aborts=aborts, duration_s=round(duration, 1), drops=drops,

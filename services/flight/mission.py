@@ -616,6 +616,7 @@ class Mission:
         self._awaiting = False
         self._site: Site | None = None
         self._site_score0 = 0.0
+        self._site_origin: np.ndarray | None = None  # where the FINAL site was when chosen
         self._site_misses = 0
         self._handover = False
         self._final_blind = False
@@ -1122,6 +1123,14 @@ class Mission:
             if self._site_misses >= self.cfg.site_miss_limit:
                 self._abort_final(f"site no longer in landing_sites ({self._site_misses} updates)")
             return
+        if self._site_origin is not None and float(np.linalg.norm(match.position[:2] - self._site_origin)) > r:
+            # refinements may not walk the site away step by step: it stays within the match
+            # radius of where it was chosen
+            self._site_misses += 1
+            if self._site_misses >= self.cfg.site_miss_limit:
+                self._abort_final(f"site moved {np.linalg.norm(match.position[:2] - self._site_origin):.2f} m "
+                                  f"from where it was chosen ({self._site_misses} updates)")
+            return
         self._site_misses = 0
         if self.cfg.site_score_drop_ratio > 0 and match.score < self.cfg.site_score_drop_ratio * self._site_score0:
             self._abort_final(f"site score fell from {self._site_score0:.3g} to {match.score:.3g}")
@@ -1218,6 +1227,7 @@ class Mission:
             self._emit(Land())
             return
         self._site_score0 = float(site.score)
+        self._site_origin = np.asarray(site.position, dtype=float)[:2].copy()
         if not math.isfinite(site.yaw_rad):
             self._site = dataclasses.replace(site, yaw_rad=self._odom.yaw_rad if self._odom else self._yaw())
 

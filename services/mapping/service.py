@@ -62,7 +62,10 @@ class LioSettings(StrictModel):
     # the autopilot estimate (flight/telemetry) holds x, y and yaw where the ground is flat and the
     # LiDAR cannot (eval_lio: 20-67 m drift without it on flat ground, 0.14-0.18 m with it)
     use_autopilot_prior: bool = True
-    prior_position_std_m: float = Field(1.0, gt=0)
+    # 0.2 m: over a flat pad the descent is degenerate in x/y and the LIO frame wandered 1.5 m
+    # in 20 s under a 1 m prior (the touchdown then misses the mapped site by as much); at 0.2 m
+    # it follows the autopilot there, 0.06 m over FINAL (tests/tools/test_closed_loop.py world)
+    prior_position_std_m: float = Field(0.2, gt=0)
     prior_attitude_std_deg: float = Field(2.0, gt=0)
     imu_wait_s: float = Field(0.1, ge=0, le=1.0)  # how long a sweep waits for the IMU that covers it
 
@@ -84,6 +87,9 @@ class SitesSettings(StrictModel):
     # its rank: the passing candidate nearest to it within this radius is published as `target`
     target_radius_m: float = Field(1.0, ge=0)
     target_max_age_s: float = Field(2.0, gt=0)  # an older flight/state target is not tested
+    # hysteresis: the target's roughness, bump, slope, inlier and torque limits are this much
+    # wider than a new site's (closed loop: grass sites flickered "rough" as points piled up)
+    target_relax: float = Field(1.25, ge=1.0, le=2.0)
 
     @model_validator(mode="after")
     def _check_search(self) -> SitesSettings:
@@ -288,7 +294,10 @@ class MappingService(Service):
                            position_m=res.position_m, quat_xyzw=res.quat_xyzw,
                            velocity_mps=np.asarray(res.velocity_map_m_s, float),
                            angular_velocity_radps=np.asarray(res.angular_velocity_body_rad_s, float),
-                           covariance=np.asarray(res.covariance, float), degenerate=bool(res.degenerate),
+                           covariance=np.asarray(res.covariance, float),
+                           # degenerate: the pose is not held on some axis, by the LiDAR nor by the
+                           # autopilot prior; degenerate_axes: what the LiDAR alone did not see
+                           degenerate=bool(res.degenerate and not res.prior_used),
                            degenerate_axes=[_LIO_AXIS_NAMES.get(a, a) for a in res.degenerate_axes],
                            n_features=int(res.n_features))
         self.pub_odo.put(odo)
@@ -366,7 +375,8 @@ class MappingService(Service):
                         self.config.sites.target_radius_m + self.site_config.candidate_radius_m + 1.0)
                 t0 = time.perf_counter()
                 res = search_sites(pts[near], lab[near], conf[near], self.site_config, target=target,
-                                   target_radius_m=self.config.sites.target_radius_m)
+                                   target_radius_m=self.config.sites.target_radius_m,
+                                   target_relax=self.config.sites.target_relax)
                 self.stats.count("site_searches")
                 self.stats.count("site_search_ms_total", int((time.perf_counter() - t0) * 1000))
                 self.last_sites = sites_message(res, time.time_ns(), map_stamp_ns,

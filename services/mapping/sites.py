@@ -206,7 +206,8 @@ class SiteSearchResult:
     n_dropped_nonfinite: int = 0
     n_bad_labels: int = 0  # labels outside [-1, NUM_CLASSES), treated as unlabelled
     # the re-evaluation of a site already chosen (search_sites' `target`): the passing
-    # candidate nearest to it, whatever the ranking; None with the reason when none passes
+    # candidate nearest to it, whatever the ranking (None when none passes), and the test the
+    # target itself failed (None when it passes)
     target: LandingSite | None = None
     target_reason: str | None = None
     grids: Any = field(default=None, repr=False)  # internal, cleared before returning
@@ -729,15 +730,30 @@ def _target_centres(xy: np.ndarray, radius_m: float, spacing_m: float) -> np.nda
     return np.vstack([xy[None, :], xy[None, :] + off])
 
 
+def relaxed_for_target(cfg: SiteSearchConfig, factor: float) -> SiteSearchConfig:
+    """The thresholds a site already chosen is re-tested against: the noise-driven ones
+    (roughness, bumps, slope, plane inlier band and ratio, tipping torque) widened by `factor` (hysteresis, so
+    a site that passed does not flicker out as more noisy points arrive); obstacle clearance,
+    edge distance and point density are kept as they are."""
+    if factor == 1.0:
+        return cfg
+    return dataclasses.replace(
+        cfg, max_sigma_z_m=cfg.max_sigma_z_m * factor, bump_height_m=cfg.bump_height_m * factor,
+        ransac_inlier_m=cfg.ransac_inlier_m * factor,
+        max_slope_deg=cfg.max_slope_deg * factor, min_inlier_ratio=cfg.min_inlier_ratio / factor,
+        max_torque_nm=cfg.torque_limit_nm * factor)
+
+
 def _evaluate_target(clean: _Clean, grids: _MapGrids | None, target_xy: np.ndarray, class_index: int,
                      radius_m: float, cfg: SiteSearchConfig) -> tuple[LandingSite | None, str | None]:
     centres = _target_centres(target_xy, radius_m, cfg.candidate_spacing_m)
     ev = _evaluate_class(clean, grids, class_index, centres, cfg, np.random.default_rng(cfg.seed))
+    r = int(ev.reason[0]) if ev.reason.size else 0
+    own = None if r == PASSED else (REASONS[r] if 0 <= r < len(REASONS) else "too_few_points")
     ok = np.flatnonzero(ev.reason == PASSED)
     if ok.size:  # centres are ordered by distance: the first passing one is the nearest
-        return _sites_at(ev, [int(ok[0])], class_index)[0], None
-    r = int(ev.reason[0]) if ev.reason.size else 0
-    return None, REASONS[r] if 0 <= r < len(REASONS) else "too_few_points"
+        return _sites_at(ev, [int(ok[0])], class_index)[0], own
+    return None, own
 
 
 def _sites_at(ev: CandidateEvaluation, chosen: list[int], class_index: int) -> list[LandingSite]:
@@ -766,6 +782,7 @@ def search_sites(
     config: SiteSearchConfig | None = None,
     target: tuple[np.ndarray, int] | None = None,
     target_radius_m: float = 1.0,
+    target_relax: float = 1.0,
 ) -> SiteSearchResult:
     """Find the best landing sites, searching terrain classes in LANDING_PRIORITY order.
 
@@ -777,7 +794,9 @@ def search_sites(
     target: (xy or xyz, class index) of a site already chosen (the one being landed on), or
         None. It is re-tested whatever its rank or class priority: `result.target` is the
         passing candidate of that class nearest to it within `target_radius_m` (the target
-        itself when it passes), else None with `result.target_reason` (its own failed test).
+        itself when it passes), else None; `result.target_reason` is the target's own failed
+        test (None when it passes itself), also when a neighbour stands in for it.
+    target_relax: >= 1, the hysteresis of that re-test (see `relaxed_for_target`).
     Returns a SiteSearchResult: the sites of the first class in priority order that has
     any, or no site with `no_site` saying why.
     """
@@ -792,7 +811,10 @@ def search_sites(
         if res.grids is None or not (clean.labels == tcls).any():
             res.target_reason = "too_few_points"
         else:
-            res.target, res.target_reason = _evaluate_target(clean, res.grids, txy, tcls, target_radius_m, cfg)
+            if not target_relax >= 1.0:
+                raise ValueError(f"target_relax: need >= 1, got {target_relax}")
+            res.target, res.target_reason = _evaluate_target(clean, res.grids, txy, tcls, target_radius_m,
+                                                             relaxed_for_target(cfg, target_relax))
     res.grids = None
     return res
 

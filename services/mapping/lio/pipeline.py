@@ -85,6 +85,7 @@ class OdometryResult:
     points_map: np.ndarray  # (N,3) float32, m, deskewed sweep in the map frame
     imu_gap: bool = False  # the IMU stream had a hole: lower confidence
     rejected: bool = False  # registration rejected, pose is the IMU (+prior) prediction
+    prior_used: bool = False  # an external pose held the axes the LiDAR did not (or all, if rejected)
     rms_residual_m: float = float("nan")
     eigenvalues: np.ndarray = field(default_factory=lambda: np.zeros(6))
 
@@ -117,6 +118,7 @@ class LioPipeline:
         self.stats: Counter = Counter()
         self._imu = ImuBuffer()
         self._priors: list[tuple[int, PosePrior]] = []
+        self._prior_used = False  # whether the last update fused an external pose
         self._reset_state()
 
     # ------------------------------------------------------------------ inputs
@@ -368,10 +370,12 @@ class LioPipeline:
 
     def _update(self, pred: NavState, P_pred: np.ndarray, feats_b: np.ndarray, t_ref: int) -> UpdateResult:
         prior = self._current_prior(t_ref)
+        self._prior_used = False
         if self.map.n == 0:
             # first sweep: the map is built at the predicted pose
             return UpdateResult(pred, P_pred, False, (), np.zeros(6), 0, float("nan"), 0, False, False)
         upd = iterated_update(pred, P_pred, feats_b, self.map, self.cfg.registration, prior)
+        self._prior_used = prior is not None and upd.degenerate
         if upd.degenerate:
             self.stats["degenerate_sweeps"] += 1
         if upd.rejected:
@@ -408,6 +412,7 @@ class LioPipeline:
             points_map=pts_map.astype(np.float32),
             imu_gap=imu_gap,
             rejected=upd.rejected,
+            prior_used=self._prior_used,
             rms_residual_m=upd.rms_m,
             eigenvalues=upd.eigenvalues,
         )

@@ -758,6 +758,21 @@ def test_final_follows_mapping_retest_of_its_site_not_the_ranking():
     assert r.phase == M.ABORTED and "no longer in landing_sites" in r.mission.reason, r.mission.reason
 
 
+def test_final_site_may_be_refined_but_not_walked_away():
+    r = Scenario(M.MissionConfig(**FAST, site_match_radius_m=1.0))
+    _in_final_low(r)
+    r.publish_sites = False
+    origin = r.mission._site.position.copy()
+    for k in range(1, 5):  # each re-test stands in a neighbour 0.5 m further east
+        q = r.mission._site.position.copy()
+        r.send(M.LandingSites(r.t, [], n_map_points=5000, target_query=q,
+                              target=M.Site(origin + [0.5 * k, 0, 0], 5.0, 0.1, 2), target_reason="near_edge"))
+        r.tick()
+        if k <= 2:
+            assert r.phase == M.FINAL and np.allclose(r.mission._site.position, origin + [0.5 * k, 0, 0])
+    assert r.phase == M.ABORTED and "moved" in r.mission.reason, r.mission.reason
+
+
 def test_final_single_missing_update_or_far_hazard_does_not_abort():
     r = Scenario()
     _in_final_low(r)
@@ -947,6 +962,7 @@ def _setup_select(r):
 def _setup_final(r):
     r.to_phase(M.FINAL)
     r.mission._site = dataclasses.replace(r.mission._site, position=r.mission._site.position + [40.0, 0, 0])
+    r.mission._site_origin = r.mission._site.position[:2].copy()  # as if chosen there
     r.extra_sites = [M.Site(r.site_lio() + [40.0, 0, 0], 10.0)]
 
 

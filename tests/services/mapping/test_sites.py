@@ -273,6 +273,7 @@ def test_target_moves_to_nearest_passing_candidate_or_fails_with_its_reason():
     assert res.target is not None
     x, y, _ = res.target.position_m
     assert 1.5 <= x <= 2.3 + 1e-9 and abs(y) <= 1.0, f"moved to {x:.2f},{y:.2f}"
+    assert res.target_reason == "near_edge", "the target's own failed test is reported"
     # a 15 deg ramp under the target: no passing candidate nearby, and the reason is its own test
     k = math.tan(math.radians(15))
     ramp = cloud(-3, 3, -3, 3, lambda x, y: k * x, seed=2)
@@ -283,3 +284,24 @@ def test_target_moves_to_nearest_passing_candidate_or_fails_with_its_reason():
     assert res.target is None and res.target_reason == "too_few_points"
     with pytest.raises(ValueError, match="target"):
         search_sites(pts, lab, target=((np.nan, 0.0), PAVED))
+
+
+def test_target_retest_has_hysteresis_on_noise_limits_only():
+    # 8 cm noise gives sigma_z ~5.4 cm: over the 5 cm limit for a new site, inside it for a
+    # chosen one (relax 1.25 -> 6.25 cm); a real 15 cm rock under the target still fails.
+    noisy = cloud(-3, 3, -3, 3, noise=0.08, seed=21)
+    name, ev = reason_at(*noisy, (0.0, 0.0))
+    assert name == "rough", f"the case needs a marginal rough site, got {name} sigma {ev.sigma_z_m[0]:.3f}"
+    strict = search_sites(*noisy, target=((0.0, 0.0), PAVED), target_radius_m=0.0)
+    relaxed = search_sites(*noisy, target=((0.0, 0.0), PAVED), target_radius_m=0.0, target_relax=1.25)
+    assert strict.target is None and strict.target_reason == "rough"
+    assert relaxed.target is not None and relaxed.target_reason is None
+
+    def rock(x, y):
+        return np.where(np.hypot(x, y) < 0.25, 0.15, 0.0)
+
+    rocky = cloud(-3, 3, -3, 3, rock, seed=5)
+    res = search_sites(*rocky, target=((0.0, 0.0), PAVED), target_radius_m=0.0, target_relax=1.25)
+    assert res.target is None and res.target_reason == "rough"
+    with pytest.raises(ValueError, match="target_relax"):
+        search_sites(*rocky, target=((0.0, 0.0), PAVED), target_relax=0.5)

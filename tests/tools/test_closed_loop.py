@@ -1,0 +1,37 @@
+"""The whole system closes the loop: simulator, vision, mapping and flight as real processes on a
+real Zenoh router, real MAVSDK against the simulated vehicle, real onnxruntime on the shipped
+models. A short flight from a low search altitude over the CI world (tools/sim/scenarios/
+ci_pad.toml: one paved pad 2 m east of the start) must go through every phase and touch down on
+ground the simulator's truth calls safe, close to the site the mission chose.
+
+About one to two minutes on the 2-core CI machine. The touchdown goal of the 30-trial
+evaluation (0.05 m) is in BENCHMARKS.md; this test holds the physical envelope of a landing
+that did not go wrong: on safe ground, within 0.3 m of the chosen site, gently.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from tools.closed_loop import TrialOptions, run_trial
+
+CI_MISSION = {"takeoff_alt_m": 4.0, "search_alt_m": 15.0, "map_alt_m": 8.0, "map_min_alt_m": 6.0,
+              "search_extent_m": 30.0, "search_leg_m": 12.0}
+
+
+@pytest.mark.timeout(420)
+def test_short_closed_loop_lands_on_safe_ground(tmp_path):
+    res = run_trial(tmp_path / "trial", TrialOptions(scenario="ci_pad", timeout_s=300, mission=CI_MISSION,
+                                                      print_phases=False))
+    phases = [p for _, p, _ in res.phases]
+    detail = f"{res.summary()}; phases {res.phases}; drops {res.drops}; logs in {res.out_dir}"
+    assert res.outcome == "landed", detail
+    order = ["PREFLIGHT", "TAKEOFF", "SEARCH", "APPROACH", "MAP", "SELECT", "FINAL", "LANDED"]
+    seen = [p for p in phases if p in order]
+    assert [p for p in order if p in seen] == order, detail
+    assert phases[-1] in ("LANDED", "DISARMED"), detail
+    assert res.touchdown_safe is True, f"touched down on unsafe ground ({res.touchdown_reason}): {detail}"
+    assert res.dist_to_chosen_m is not None and res.dist_to_chosen_m <= 0.3, detail
+    assert abs(res.touchdown_vertical_speed_mps) <= 1.0, f"hard touchdown: {detail}"
+    assert res.touchdown_tilt_deg <= 10.0, f"tilted touchdown: {detail}"
+    assert (tmp_path / "trial" / "result.json").exists() and (tmp_path / "trial" / "topdown.png").exists()
