@@ -194,7 +194,9 @@ def write_configs(out: Path, opts: TrialOptions, endpoint: str, mav_port: int) -
                   **{"segmentation": {"intra_op_threads": 1}, "tracker": {"intra_op_threads": 1}})
     for k, v in opts.vision.items():
         vision[k] = {**vision.get(k, {}), **v} if isinstance(v, dict) else v
-    mapping = dict(common, calibration=str(calib))
+    # the site search's vehicle footprint is the simulated vehicle's (the truth's safe-landing disc)
+    mapping = dict(common, calibration=str(calib),
+                   sites={"search": {"top_k": 20, "footprint_radius_m": float(scn.landing.footprint_radius_m)}})
     for k, v in opts.mapping.items():
         mapping[k] = {**mapping.get(k, {}), **v} if isinstance(v, dict) else v
     flight = dict(common, mission={**DEMO_MISSION, **opts.mission},

@@ -57,6 +57,7 @@ ACTIVE = frozenset({SEARCH, APPROACH, MAP, SELECT, FINAL})
 
 SEARCH_PATTERNS = ("expanding_square", "lawnmower")
 MAPPING_LOST_ACTIONS = ("land", "return")
+FINAL_POSITIONS = ("held_offset", "lio")
 HAZARD_KINDS = ("person", "vehicle", "obstacle")
 
 
@@ -125,6 +126,17 @@ class MissionConfig:
     final_max_xy_speed_m_s: float = 1.5
     final_xy_tolerance_m: float = 0.5  # descend only while this close over the site ...
     land_xy_tolerance_m: float = 0.08  # ... narrowing to this at the handover height (and to hand over)
+    # What FINAL flies on. "held_offset": the autopilot's estimate moved by the LIO-minus-autopilot
+    # offset taken when FINAL starts (the site was mapped and chosen in that frame), held through
+    # the descent; "lio": that offset re-taken at every sweep. Closed loop: the LIO frame moved up
+    # to 1.4 m against the truth in FINAL (flat ground, degenerate) while the autopilot drifted
+    # ~0.1 m, so "held_offset" lands where the site was mapped; "lio" suits a LIO that holds.
+    final_position: str = "held_offset"
+    final_frame_shift_warn_m: float = 0.5  # notice when the two frames move apart this much in FINAL
+    # a site farther than this when FINAL starts is reached at the transit altitude: climb in
+    # place, fly over, descend (a level flight at mapping height flew into a tree crown, eval)
+    final_transit_min_dist_m: float = 3.0
+    final_transit_alt_m: float = 0.0  # above home; 0: search_alt_m (the height flown clear of all)
     descent_fast_m_s: float = 1.2
     descent_slow_m_s: float = 0.3
     descent_fast_height_m: float = 8.0  # full speed above, slow below descent_slow_height_m
@@ -167,12 +179,15 @@ class MissionConfig:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if isinstance(v, bool) or f.name in ("search_pattern", "mapping_lost_action", "camera_R_bodyxy_camxy"):
+            if isinstance(v, bool) or f.name in ("search_pattern", "mapping_lost_action", "camera_R_bodyxy_camxy",
+                                                 "final_position"):
                 continue
             if not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise MissionConfigError(f"mission.{f.name}: {v!r} is not a finite number")
             if v < 0:
                 raise MissionConfigError(f"mission.{f.name}: {v!r} must not be negative")
+        if self.final_position not in FINAL_POSITIONS:
+            raise MissionConfigError(f"mission.final_position: {self.final_position!r} not in {FINAL_POSITIONS}")
         if self.search_pattern not in SEARCH_PATTERNS:
             raise MissionConfigError(f"mission.search_pattern: {self.search_pattern!r} not in {SEARCH_PATTERNS}")
         if self.mapping_lost_action not in MAPPING_LOST_ACTIONS:
@@ -617,6 +632,9 @@ class Mission:
         self._site: Site | None = None
         self._site_score0 = 0.0
         self._site_origin: np.ndarray | None = None  # where the FINAL site was when chosen
+        self._final_offset: np.ndarray | None = None  # LIO minus autopilot, held through FINAL
+        self._final_near = self._final_transit_up = False  # FINAL transit: over the site / climbed
+        self._frame_shift_noticed = False
         self._site_misses = 0
         self._handover = False
         self._final_blind = False
@@ -740,13 +758,29 @@ class Mission:
     def _fresh(self, ev, max_age_s: float) -> bool:
         return ev is not None and self.now_s - ev.now_s <= max_age_s
 
+    def _lio_offset(self) -> np.ndarray | None:
+        """LIO minus autopilot position (3,) at the last sweep's capture time; None without both."""
+        o = self._odom
+        if o is None or self._tel is None or not self._pos_hist:
+            return None
+        return o.position_map - self._pos_at(o.captured_s if o.captured_s is not None else o.now_s)
+
     def _final_pos(self) -> np.ndarray:
         """Position (3,) in the map (LIO) frame now: the autopilot's estimate, which is frequent
-        and fresh, moved by the LIO-minus-autopilot offset at the last sweep's capture time."""
-        o = self._odom
-        if self._tel is None or not self._pos_hist:
-            return o.position_map
-        return self._pos() + (o.position_map - self._pos_at(o.captured_s if o.captured_s is not None else o.now_s))
+        and fresh, moved by the LIO-minus-autopilot offset (see MissionConfig.final_position)."""
+        off = self._lio_offset()
+        if off is None:
+            return self._odom.position_map
+        if self.cfg.final_position == "lio":
+            return self._pos() + off
+        if self._final_offset is None:
+            self._final_offset = off
+        elif not self._frame_shift_noticed and np.linalg.norm(off[:2] - self._final_offset[:2]) > \
+                self.cfg.final_frame_shift_warn_m:
+            self._frame_shift_noticed = True
+            self._notice("warning", f"LIO and autopilot frames moved {np.linalg.norm(off[:2] - self._final_offset[:2]):.2f} m "
+                                    "apart in FINAL; flying on the offset held since the site was chosen")
+        return self._pos() + self._final_offset
 
     def _odom_ok(self) -> bool:
         return self._fresh(self._odom, self.cfg.odometry_max_age_s) and not self._odom.degenerate
@@ -1228,6 +1262,9 @@ class Mission:
             return
         self._site_score0 = float(site.score)
         self._site_origin = np.asarray(site.position, dtype=float)[:2].copy()
+        self._final_offset = self._lio_offset()  # the frame the site was chosen in
+        self._final_near = self._final_transit_up = False
+        self._frame_shift_noticed = False
         if not math.isfinite(site.yaw_rad):
             self._site = dataclasses.replace(site, yaw_rad=self._odom.yaw_rad if self._odom else self._yaw())
 
@@ -1435,6 +1472,16 @@ class Mission:
         dist = float(np.linalg.norm(err))
         h = float(p[2] - self._site.position[2])
         v_xy = clip_norm(c.final_xy_gain_per_s * err, c.final_max_xy_speed_m_s)
+        if not self._final_near and dist > c.final_transit_min_dist_m:
+            th = c.final_transit_alt_m if c.final_transit_alt_m > 0 else c.search_alt_m
+            vz = self._alt_hold_vz(th, c.max_up_speed_m_s, c.max_down_speed_m_s)
+            if not self._final_transit_up and self._height() < th - c.alt_tolerance_m:
+                self._velocity(np.array([0.0, 0.0, vz]), self._site.yaw_rad)  # climb in place first
+                return
+            self._final_transit_up = True
+            self._velocity(np.array([v_xy[0], v_xy[1], vz]), self._site.yaw_rad)
+            return
+        self._final_near = True
         if dist <= final_xy_tolerance_m(h, c):
             if h <= c.land_handover_height_m:
                 self._handover = True

@@ -30,6 +30,9 @@ def test_trial_configs_load_with_each_service_class(tmp_path):
         cfg = load_config(files[name], cls)
         assert cfg.zenoh.connect == ["tcp/127.0.0.1:7999"], name
     assert "udpin://0.0.0.0:14600" in files["flight"].read_text()
+    mapping = load_config(files["mapping"], MappingConfig)
+    assert mapping.sites.search["footprint_radius_m"] == 1.0, "the site search uses the simulated vehicle's footprint"
+    assert load_config(files["vision"], VisionConfig).calibration == mapping.calibration is not None
 
 
 def test_suite_mixes_random_adversarial_and_wind():

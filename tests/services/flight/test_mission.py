@@ -525,6 +525,31 @@ def test_final_flies_on_telemetry_corrected_by_late_sparse_odometry():
                                                                       + r.cfg.final_xy_tolerance_m))
 
 
+@pytest.mark.parametrize("mode", ["held_offset", "lio"])
+def test_final_frame_modes_when_the_lio_frame_drifts_in_final(mode):
+    # The site was mapped and chosen with LIO = autopilot + (3, -2); during FINAL the LIO frame
+    # drifts 0.05 m/s east against the world. "held_offset" lands where the site was mapped;
+    # "lio" follows the drifting frame (right only when the map drifts with it).
+    r = Scenario(M.MissionConfig(**FAST, final_position=mode), odom_offset=(3.0, -2.0, 0.0))
+    r.to_phase(M.FINAL)
+    site_lio = r.site_lio().copy()
+    r.publish_sites = False
+    r.periodic.append(lambda r: M.LandingSites(r.t, [M.Site(site_lio, 10.0, 0.3)], n_map_points=5000))
+    t0 = r.t
+    while r.phase == M.FINAL and r.t < t0 + 200:
+        r.odom_offset = np.array([3.0 + 0.05 * (r.t - t0), -2.0, 0.0])
+        r.tick()
+    assert r.of(M.Land), r.mission.reason
+    drift = 0.05 * (r.t - t0)
+    off_world = float(np.linalg.norm(r.vehicle.pos[:2] - r.target))
+    if mode == "held_offset":
+        assert off_world <= r.cfg.land_xy_tolerance_m + 0.05, f"{off_world:.2f} m from the mapped site"
+    else:
+        assert off_world >= 0.5 * drift, f"lio mode should follow the {drift:.2f} m frame drift"
+    with pytest.raises(M.MissionConfigError, match="final_position"):
+        M.MissionConfig(final_position="gps")
+
+
 def test_full_flight_phases_and_landing_on_the_lio_site():
     r = Scenario(odom_offset=(3.0, -2.0, 0.5))
     r.to_phase(M.DISARMED, max_s=300)
@@ -682,10 +707,34 @@ def test_final_descent_commands_slow_down_and_hand_over():
 def test_final_holds_altitude_until_over_the_site():
     r = Scenario()
     r.to_phase(M.FINAL)
-    r.mission._site = dataclasses.replace(r.mission._site, position=r.mission._site.position + [6.0, 0, 0])
+    r.mission._site = dataclasses.replace(r.mission._site, position=r.mission._site.position + [2.0, 0, 0])
     v = vel_cmds(r.tick())[-1].v_map
-    assert v[2] == pytest.approx(0.0) and v[0] > 0, f"moves over first, no descent while 6 m off: {v}"
+    assert v[2] == pytest.approx(0.0) and v[0] > 0, f"moves over first, no descent while 2 m off: {v}"
     assert np.linalg.norm(v[:2]) <= r.cfg.final_max_xy_speed_m_s + 1e-9
+
+
+def test_final_far_site_is_reached_at_the_transit_altitude():
+    # 12 m away at mapping height: climb in place to the search altitude, fly over, then descend
+    r = Scenario(target=(20.0, 10.0))
+    r.to_phase(M.FINAL)
+    r.target = r.target + [12.0, 0.0]  # mapping now reports the site 12 m east
+    r.mission._site = dataclasses.replace(r.mission._site, position=r.site_lio().copy())
+    r.mission._site_origin = r.mission._site.position[:2].copy()
+    r.mission._final_near = r.mission._final_transit_up = False  # as if FINAL began with it there
+    start_xy, h0 = r.vehicle.pos[:2].copy(), r.mission._height()
+    assert h0 < r.cfg.search_alt_m - 2
+    top = r.cfg.search_alt_m - r.cfg.alt_tolerance_m
+    while r.mission._height() < top:
+        v = vel_cmds(r.tick())[-1].v_map
+        assert v[2] > 0 and (np.allclose(v[:2], 0.0) or r.mission._final_transit_up), f"climbs in place first: {v}"
+        assert r.t < 200
+    assert np.linalg.norm(r.vehicle.pos[:2] - start_xy) < 0.2, "moved over before climbing"
+    while np.linalg.norm(r.vehicle.pos[:2] - r.target) > r.cfg.final_transit_min_dist_m:
+        r.tick()
+        assert r.mission._height() >= top - 0.5, "transit holds the transit altitude"
+        assert r.t < 300
+    r.run_until(lambda r: r.phase in (M.LANDED, M.DISARMED), 200, "lands after the transit")
+    assert np.linalg.norm(r.vehicle.pos[:2] - r.target) <= r.cfg.land_xy_tolerance_m + 0.05
 
 
 def _in_final_low(r: Scenario, height_m: float = 4.0) -> None:
