@@ -73,7 +73,7 @@ DEMO_MISSION: dict[str, Any] = {
 class TrialResult:
     scenario: str
     seed: int | None
-    outcome: str  # landed | no_touchdown | timeout | failed
+    outcome: str  # landed (on a chosen site) | returned (landed home after RETURN) | no_touchdown | timeout | failed
     final_phase: str | None
     phases: list[tuple[float, str, str]]  # (t since start s, phase, reason)
     phase_durations_s: dict[str, float]
@@ -98,7 +98,7 @@ class TrialResult:
     out_dir: str
 
     def summary(self) -> str:
-        if self.outcome != "landed":
+        if self.outcome != "landed" or self.dist_to_chosen_m is None:
             return f"{self.scenario} seed {self.seed}: {self.outcome} in phase {self.final_phase} after {self.duration_s:.0f} s"
         return (f"{self.scenario} seed {self.seed}: landed {'SAFE' if self.touchdown_safe else 'UNSAFE'} "
                 f"({self.touchdown_reason}); {self.dist_to_chosen_m:.3f} m from the chosen site, "
@@ -195,8 +195,10 @@ def write_configs(out: Path, opts: TrialOptions, endpoint: str, mav_port: int) -
     for k, v in opts.vision.items():
         vision[k] = {**vision.get(k, {}), **v} if isinstance(v, dict) else v
     # the site search's vehicle footprint is the simulated vehicle's (the truth's safe-landing disc)
+    from services.mapping.service import SitesSettings
+
     mapping = dict(common, calibration=str(calib),
-                   sites={"search": {"top_k": 20, "footprint_radius_m": float(scn.landing.footprint_radius_m)}})
+                   sites={"search": {**SitesSettings().search, "footprint_radius_m": float(scn.landing.footprint_radius_m)}})
     for k, v in opts.mapping.items():
         mapping[k] = {**mapping.get(k, {}), **v} if isinstance(v, dict) else v
     flight = dict(common, mission={**DEMO_MISSION, **opts.mission},
@@ -260,7 +262,10 @@ def run_trial(out: str | Path, opts: TrialOptions) -> TrialResult:
                 log.error("process(es) exited: %s (see %s)", ", ".join(dead), out / "logs")
                 break
             if final_phase == "DISARMED":
-                outcome = "landed" if w.touchdowns else "no_touchdown"
+                # down after RETURN (no site found, or a failsafe): home, not on a chosen site
+                landed_from = [st.previous_phase for _, st in w.states if st.phase == "LANDED"]
+                returned = bool(landed_from) and landed_from[-1] == "RETURN"
+                outcome = ("returned" if returned else "landed") if w.touchdowns else "no_touchdown"
                 break
             if final_phase == "FAILED":
                 outcome = "failed"

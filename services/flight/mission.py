@@ -632,6 +632,7 @@ class Mission:
         self._site: Site | None = None
         self._site_score0 = 0.0
         self._site_origin: np.ndarray | None = None  # where the FINAL site was when chosen
+        self._search_climb_xy: np.ndarray | None = None  # SEARCH below its altitude: climb here first
         self._final_offset: np.ndarray | None = None  # LIO minus autopilot, held through FINAL
         self._final_near = self._final_transit_up = False  # FINAL transit: over the site / climbed
         self._frame_shift_noticed = False
@@ -1183,6 +1184,7 @@ class Mission:
             self._waypoints = search_waypoints(self.cfg.search_pattern, self.cfg.search_leg_m, self.cfg.search_extent_m)
             self._wp_index = 0
         self._search_yaw = self._yaw()
+        self._search_climb_xy = None
 
     def _enter_approach(self, resumed: bool = False, candidate: CandidateInfo | None = None,
                         ground_xy: np.ndarray | None = None, rerequest: bool = False, **_) -> None:
@@ -1347,6 +1349,14 @@ class Mission:
                 return
             wp = self._search_origin + self._waypoints[self._wp_index]
         z = (self._home_z or 0.0) + c.search_alt_m
+        if self._height() < c.search_alt_m - c.alt_tolerance_m:
+            # below the search altitude (a search after a failed approach starts low): climb in
+            # place first; a diagonal climb flew into a 12 m tree crown in the evaluation
+            if self._search_climb_xy is None:
+                self._search_climb_xy = pos[:2].copy()
+            wp = self._search_climb_xy
+        else:
+            self._search_climb_xy = None
         self._emit(PositionSetpoint(np.array([wp[0], wp[1], z]), yaw_rad=self._search_yaw))
 
     def _choose_candidate(self) -> tuple[CandidateInfo, np.ndarray] | None:

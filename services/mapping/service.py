@@ -80,9 +80,12 @@ class FusionSettings(StrictModel):
 class SitesSettings(StrictModel):
     rate_hz: float = Field(2.0, gt=0, le=20)
     search_radius_m: float = Field(30.0, gt=0)  # search the map within this distance of the vehicle
-    # SiteSearchConfig fields; 20 sites so the flight service's re-check finds its site in every
-    # update (with 5, a site that slips to 6th as the map grows reads as gone and aborts FINAL)
-    search: dict[str, Any] = Field(default_factory=lambda: {"top_k": 20})
+    # SiteSearchConfig fields. 20 sites for the ground station and SELECT's choice. Roughness 2 cm
+    # and bumps 5 cm (the search's own defaults, 5 and 10 cm, are for raw clouds): on the voxel
+    # map they halved the unsafe picks against the simulator's truth (eval_sites: 4 -> 2 of 32;
+    # 1 -> 4 missed), and a closed-loop trial landed on a 6.8 cm bump with the looser ones.
+    search: dict[str, Any] = Field(default_factory=lambda: {"top_k": 20, "max_sigma_z_m": 0.02,
+                                                            "bump_height_m": 0.05})
     # the site flight is landing on (flight/state target) is re-tested in every search, whatever
     # its rank: the passing candidate nearest to it within this radius is published as `target`
     target_radius_m: float = Field(1.0, ge=0)
@@ -202,6 +205,7 @@ class MappingService(Service):
         self._lio_counts: dict[str, int] = {}
         self._last_odo: msg.Odometry | None = None
         self._map_stamp_ns = 0
+        self._map_gen = 0  # bumped when the site map is dropped: a search of the old one is not published
         self._worker_busy = threading.Event()
         self._next_sites = self._next_snapshot = 0.0
         self.last_sites: msg.LandingSites | None = None
@@ -239,6 +243,7 @@ class MappingService(Service):
     def reset_map(self) -> None:
         self.lio.reset(keep_state=True)
         self.semantic = SemanticVoxelMap(self.config.fusion.voxel_size_m, max_voxels=self.config.fusion.max_voxels)
+        self._map_gen += 1
         self.stats.count("map_resets")
 
     def _sync_lio_counters(self) -> None:
@@ -302,7 +307,17 @@ class MappingService(Service):
                            n_features=int(res.n_features))
         self.pub_odo.put(odo)
         self._last_odo = odo
-        if res.rejected:  # the pose is not map-registered: its points would smear the site map
+        if res.map_rebuilt:
+            # the LIO map started over in the prior's frame: the site map of the old frame would
+            # put sites where they are not; drop it and say so at once
+            self.semantic = SemanticVoxelMap(self.config.fusion.voxel_size_m, max_voxels=self.config.fusion.max_voxels)
+            self.stats.count("site_map_dropped_lio_rebuilt")
+            self._map_gen += 1
+            log.warning("LIO map rebuilt after refused registrations: site map dropped")
+            self.last_sites = msg.LandingSites(stamp_ns=time.time_ns(), map_stamp_ns=int(res.stamp_ns), sites=[],
+                                               rejected={}, no_site_reason="map_rebuilt", n_map_points=0)
+            self.pub_sites.put(self.last_sites)
+        if res.rejected and not res.map_rebuilt:  # not map-registered: its points would smear the site map
             self.stats.count("sweeps_not_fused_rejected")
             return
         self._fuse(res.points_map, res.T_map_body, int(res.stamp_ns))
@@ -347,7 +362,8 @@ class MappingService(Service):
         if do_snap:
             self._next_snapshot = now + 1.0 / self.config.snapshot.rate_hz
         self._worker_busy.set()
-        threading.Thread(target=self._work, args=(pts, lab, conf, centre, self._map_stamp_ns, do_sites, do_snap, target),
+        threading.Thread(target=self._work, args=(pts, lab, conf, centre, self._map_stamp_ns, do_sites, do_snap, target,
+                                                  self._map_gen),
                          name="sites", daemon=True).start()
 
     def _on_flight_state(self, m: msg.FlightState) -> None:  # bus callback: store only
@@ -366,7 +382,7 @@ class MappingService(Service):
             return None
         return np.asarray(m.target_m, dtype=np.float64).copy(), int(m.target_class_id)
 
-    def _work(self, pts, lab, conf, centre, map_stamp_ns, do_sites, do_snap, target=None) -> None:
+    def _work(self, pts, lab, conf, centre, map_stamp_ns, do_sites, do_snap, target=None, gen=None) -> None:
         try:
             if do_sites:
                 near = np.linalg.norm(pts[:, :2] - centre[:2], axis=1) <= self.config.sites.search_radius_m
@@ -379,6 +395,9 @@ class MappingService(Service):
                                    target_relax=self.config.sites.target_relax)
                 self.stats.count("site_searches")
                 self.stats.count("site_search_ms_total", int((time.perf_counter() - t0) * 1000))
+                if gen is not None and gen != self._map_gen:
+                    self.stats.count("site_search_of_dropped_map")
+                    return
                 self.last_sites = sites_message(res, time.time_ns(), map_stamp_ns,
                                                 None if target is None else target[0])
                 self.pub_sites.put(self.last_sites)

@@ -732,16 +732,19 @@ def _target_centres(xy: np.ndarray, radius_m: float, spacing_m: float) -> np.nda
 
 def relaxed_for_target(cfg: SiteSearchConfig, factor: float) -> SiteSearchConfig:
     """The thresholds a site already chosen is re-tested against: the noise-driven ones
-    (roughness, bumps, slope, plane inlier band and ratio, tipping torque) widened by `factor` (hysteresis, so
-    a site that passed does not flicker out as more noisy points arrive); obstacle clearance,
-    edge distance and point density are kept as they are."""
+    (roughness, bumps, slope, plane inlier band and ratio, tipping torque) widened by `factor`
+    (hysteresis, so a site that passed does not flicker out as more noisy points arrive), and the
+    edge distance less the margin; obstacle clearance and point density are kept as they are."""
     if factor == 1.0:
         return cfg
     return dataclasses.replace(
         cfg, max_sigma_z_m=cfg.max_sigma_z_m * factor, bump_height_m=cfg.bump_height_m * factor,
         ransac_inlier_m=cfg.ransac_inlier_m * factor,
         max_slope_deg=cfg.max_slope_deg * factor, min_inlier_ratio=cfg.min_inlier_ratio / factor,
-        max_torque_nm=cfg.torque_limit_nm * factor)
+        max_torque_nm=cfg.torque_limit_nm * factor,
+        # the edge: a chosen site may use its margin (never closer than the footprint itself);
+        # region edges come from projected labels and move by a cell or two as the map fills
+        min_edge_distance_m=max(cfg.footprint_radius_m, cfg.edge_distance_limit_m - cfg.margin_m))
 
 
 def _evaluate_target(clean: _Clean, grids: _MapGrids | None, target_xy: np.ndarray, class_index: int,

@@ -66,6 +66,11 @@ class LioConfig:
     # registration
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
     prior_max_age_ns: int = 200_000_000
+    # After this many refused registrations in a row while an external pose holds the state, the
+    # map is started over at the held pose (0: never). The map is then in a frame the prior has
+    # left (the pose follows the prior, the map does not), and every later match is refused too:
+    # an eval trial with gusts refused 231 sweeps in a row and its site map stopped growing.
+    rebuild_after_rejections: int = 10
     seed: int = 0
 
 
@@ -86,6 +91,7 @@ class OdometryResult:
     imu_gap: bool = False  # the IMU stream had a hole: lower confidence
     rejected: bool = False  # registration rejected, pose is the IMU (+prior) prediction
     prior_used: bool = False  # an external pose held the axes the LiDAR did not (or all, if rejected)
+    map_rebuilt: bool = False  # the map was started over at this pose (see LioConfig.rebuild_after_rejections)
     rms_residual_m: float = float("nan")
     eigenvalues: np.ndarray = field(default_factory=lambda: np.zeros(6))
 
@@ -119,6 +125,7 @@ class LioPipeline:
         self._imu = ImuBuffer()
         self._priors: list[tuple[int, PosePrior]] = []
         self._prior_used = False  # whether the last update fused an external pose
+        self._rejected_in_row = 0
         self._reset_state()
 
     # ------------------------------------------------------------------ inputs
@@ -215,11 +222,23 @@ class LioPipeline:
         self._state, self._P = upd.state, upd.P
         # 7. map update with the deskewed sweep, evict far voxels
         pts_map = pts_b @ upd.state.R_map_body.T + upd.state.p_map_m
-        if not upd.rejected:
+        self._rejected_in_row = self._rejected_in_row + 1 if upd.rejected else 0
+        rebuilt = False
+        n_rebuild = self.cfg.rebuild_after_rejections
+        if upd.rejected and self._prior_used and n_rebuild > 0 and self._rejected_in_row >= n_rebuild:
+            logger.warning("%d registrations refused in a row: map started over at the pose the external "
+                           "pose holds", self._rejected_in_row)
+            self.map.clear()
+            self.stats["map_rebuilt_after_rejections"] += 1
+            self._rejected_in_row = 0
+            rebuilt = True
+        if not upd.rejected or rebuilt:
             self._update_map(pts_map)
         self._last_sweep_ns = int(stamp_ns)
         self._imu.prune_before(t_ref)
-        return self._result(upd, traj, feat_idx.size, pts_map, imu_gap)
+        res = self._result(upd, traj, feat_idx.size, pts_map, imu_gap)
+        res.map_rebuilt = rebuilt
+        return res
 
     def _plane_features(self, pts_l, pts_b, t_pts, ring) -> np.ndarray:
         c = self.cfg

@@ -391,6 +391,25 @@ def test_search_flies_the_pattern_and_returns_when_done():
     assert r.of(M.ReturnToLaunch) and "without a candidate" in r.mission.reason
 
 
+def test_search_from_low_climbs_in_place_before_flying_the_pattern():
+    # a search that starts low (after a failed approach, at mapping height) must not climb on a
+    # diagonal towards the next waypoint: the evaluation flew into a tree crown that way
+    cfg = M.MissionConfig(**FAST, search_leg_m=10.0, search_extent_m=20.0)
+    r = Rig(cfg, pos=np.array([5.0, -3.0, 8.0]), armed=True, in_air=True)
+    r.alive("vision", "mapping")
+    r.run_until(lambda r: r.phase == M.SEARCH, 10, "search")
+    start = r.vehicle.pos[:2].copy()
+    while r.mission._height() < cfg.search_alt_m - cfg.alt_tolerance_m:
+        out = r.tick()
+        sp = [c for c in out if isinstance(c, M.PositionSetpoint)]
+        if r.mission._height() < cfg.search_alt_m - cfg.alt_tolerance_m:  # as the mission saw it this tick
+            assert sp and np.allclose(sp[-1].p_map[:2], start, atol=1e-6), "climbs over where it was"
+        assert r.t < 60
+    assert np.linalg.norm(r.vehicle.pos[:2] - start) < 0.2
+    r.run(5.0)
+    assert np.linalg.norm(r.vehicle.pos[:2] - start) > 1.0, "then flies the pattern"
+
+
 # ---- approach --------------------------------------------------------------------------------
 
 

@@ -20,8 +20,15 @@ from services.runtime.config import dump_toml  # noqa: E402
 from shared_schema import Keys  # noqa: E402
 from shared_schema import messages as m  # noqa: E402
 from shared_schema.classes import GRASS, PAVED  # noqa: E402
-from shared_schema.keys import (FLIGHT_STATE, IMU, LIDAR_POINTS, MAPPING_MAP, MAPPING_ODOMETRY, MAPPING_SITES,  # noqa: E402
-                                VISION_MASK)
+from shared_schema.keys import (  # noqa: E402
+    FLIGHT_STATE,
+    IMU,
+    LIDAR_POINTS,
+    MAPPING_MAP,
+    MAPPING_ODOMETRY,
+    MAPPING_SITES,
+    VISION_MASK,
+)
 
 # nadir camera: optical axis = body -z, image top = body forward
 T_BODY_CAMERA = np.array([[0, -1, 0, 0], [-1, 0, 0, 0], [0, 0, -1, -0.05], [0, 0, 0, 1.0]])

@@ -305,3 +305,15 @@ def test_target_retest_has_hysteresis_on_noise_limits_only():
     assert res.target is None and res.target_reason == "rough"
     with pytest.raises(ValueError, match="target_relax"):
         search_sites(*rocky, target=((0.0, 0.0), PAVED), target_relax=0.5)
+
+
+def test_target_retest_may_use_the_edge_margin_but_not_the_footprint():
+    pts, lab = cloud(-3, 3, -3, 3, seed=1)
+    cfg = SiteSearchConfig()  # candidate radius 0.7 = footprint 0.5 + margin 0.2; edge limit 0.7
+    at = (2.6, 0.0)  # edge distance 0.5 m (0.2 m cells): a new site fails near_edge, a chosen one passes
+    assert reason_at(pts, lab, at, cfg=cfg)[0] == "near_edge"
+    res = search_sites(pts, lab, config=cfg, target=(at, PAVED), target_radius_m=0.0, target_relax=1.25)
+    assert res.target is not None, res.target_reason
+    at = (2.85, 0.0)  # edge distance under the 0.5 m footprint itself: fails even when chosen
+    res = search_sites(pts, lab, config=cfg, target=(at, PAVED), target_radius_m=0.0, target_relax=1.25)
+    assert res.target is None and res.target_reason == "near_edge"

@@ -144,10 +144,15 @@ def test_rejected_registrations_fall_back_to_the_external_pose():
     d = np.array([r.T_map_body[:3, 3] for r in res]) - np.array(truth)[:, :3, 3]
     assert pipe.stats["registration_rejected"] >= 0.5 * len(res), "the test needs refused matches"
     assert all(r.degenerate for r in res if r.rejected), "a refused sweep is flagged"
+    # refused 10 times in a row while the prior holds the pose: the map starts over there
+    rebuilt = [i for i, r in enumerate(res) if r.map_rebuilt]
+    assert rebuilt and pipe.stats["map_rebuilt_after_rejections"] == len(rebuilt)
+    assert all(res[i].rejected for i in rebuilt) and min(np.diff(rebuilt), default=10) >= 10
     # (with the bare IMU prediction kept on refused sweeps this reaches 3.5 m)
     assert np.max(np.linalg.norm(d, axis=1)) <= 6 * sig, f"error up to {np.max(np.linalg.norm(d, axis=1)):.2f} m"
 
     pipe2 = LioPipeline(_config(traj, **cfg))
     res2, truth2 = synth.run_pipeline(pipe2, world, traj, 0.3, 6.0, n_cols=400, imu_kwargs=imu)
+    assert not any(r.map_rebuilt for r in res2), "no map rebuild without an external pose to anchor it"
     d2 = np.array([r.T_map_body[:3, 3] for r in res2]) - np.array(truth2)[:, :3, 3]
     assert np.linalg.norm(d2[-1, :2]) >= 2 * np.linalg.norm(d[-1, :2]), "the external pose made no difference"
