@@ -27,7 +27,7 @@ from services.runtime.config import dump_toml  # noqa: E402
 from shared_schema import Keys  # noqa: E402
 from shared_schema import messages as m  # noqa: E402
 from shared_schema.classes import PAVED  # noqa: E402
-from shared_schema.keys import IMU, LIDAR_POINTS, MAPPING_SITES, VISION_MASK  # noqa: E402
+from shared_schema.keys import MAPPING_SITES  # noqa: E402
 from tools.record import Recorder, replay, resolve_keys  # noqa: E402
 
 T_BODY_CAMERA = np.array([[0, -1, 0, 0], [-1, 0, 0, 0], [0, 0, -1, -0.05], [0, 0, 0, 1.0]])
@@ -72,22 +72,7 @@ def test_replayed_flight_chooses_the_same_site(tmp_path, client_settings):
         # 1. the live flight, recorded
         svc, th = _mapping(tmp_path, client_settings, "live")
         rec = Recorder(s, resolve_keys(["sensors/**", "vision/**"], VEHICLE), rec_path)
-        pub_imu, pub_pts, pub_mask = bus.publisher(IMU), bus.publisher(LIDAR_POINTS), bus.publisher(VISION_MASK)
-        time.sleep(1.0)
-        st, gy, ac = synth.imu_samples(traj, 0.0, 7.2)
-        info = m.CameraInfo(320, 240, K, np.zeros(5))
-        mask = np.full((240, 320), PAVED, np.uint8)
-        sent, t_wall = 0, time.monotonic()
-        for k, t0 in enumerate(np.arange(0.3, 7.0, 0.1)):
-            sw = synth.lidar_sweep(world, traj, t0, n_cols=900, seed=k)
-            end_ns = int(round((t0 + 0.1) * 1e9))
-            j = int(np.searchsorted(st, end_ns, side="right"))
-            pub_imu.put(m.ImuBatch("imu", st[sent:j], gy[sent:j], ac[sent:j]))
-            sent = j
-            pub_mask.put(m.LabelMask.from_labels(mask, stamp_ns=end_ns, seq=k, info=info, class_digest="x", model="c"))
-            pub_pts.put(m.PointCloud(sw.stamp_ns, k, "lidar", sw.xyz, np.zeros(len(sw.xyz), "f4"),
-                                     sw.t_offset_ns.astype(np.int32), sw.ring))
-            time.sleep(max(0.0, t_wall + 0.1 * (k + 1) - time.monotonic()))
+        synth.publish_descent(bus, traj, world, K, PAVED)
         time.sleep(1.5)
         rec.close()
         _stop(svc, th)

@@ -22,12 +22,9 @@ from shared_schema import messages as m  # noqa: E402
 from shared_schema.classes import GRASS, PAVED  # noqa: E402
 from shared_schema.keys import (  # noqa: E402
     FLIGHT_STATE,
-    IMU,
-    LIDAR_POINTS,
     MAPPING_MAP,
     MAPPING_ODOMETRY,
     MAPPING_SITES,
-    VISION_MASK,
 )
 
 # nadir camera: optical axis = body -z, image top = body forward
@@ -61,29 +58,7 @@ def test_descent_gives_odometry_map_and_a_site(mapping, client_settings):
         bus.subscribe(MAPPING_ODOMETRY, odo.put)
         bus.subscribe(MAPPING_SITES, sites.put)
         bus.subscribe(MAPPING_MAP, maps.put)
-        pub_imu, pub_pts, pub_mask = bus.publisher(IMU), bus.publisher(LIDAR_POINTS), bus.publisher(VISION_MASK)
-        time.sleep(1.0)  # the service's subscriptions propagate
-        st, gy, ac = synth.imu_samples(traj, 0.0, 7.2)
-        info = m.CameraInfo(320, 240, K, np.zeros(5))
-        mask = np.full((240, 320), PAVED, np.uint8)
-        sent_imu = 0
-        t_wall = time.monotonic()
-        for k, t0 in enumerate(np.arange(0.3, 7.0, 0.1)):
-            sw = synth.lidar_sweep(world, traj, t0, n_cols=900, seed=k)
-            end_ns = int(round((t0 + 0.1) * 1e9))
-            j = int(np.searchsorted(st, end_ns, side="right"))
-            pub_imu.put(m.ImuBatch("imu", st[sent_imu:j], gy[sent_imu:j], ac[sent_imu:j]))
-            sent_imu = j
-            pub_mask.put(m.LabelMask.from_labels(mask, stamp_ns=end_ns, seq=k, info=info, class_digest="x", model="const"))
-            xyz = sw.xyz
-            if k == 30:  # bad input mid-flight: NaN points and an empty sweep
-                xyz = xyz.copy()
-                xyz[:500] = np.nan
-                pub_pts.put(m.PointCloud(sw.stamp_ns - 1, 999, "lidar", np.zeros((0, 3), "f4"), np.zeros(0, "f4"),
-                                         np.zeros(0, "i4"), np.zeros(0, "u2")))
-            pub_pts.put(m.PointCloud(sw.stamp_ns, k, "lidar", xyz, np.zeros(len(xyz), "f4"),
-                                     sw.t_offset_ns.astype(np.int32), sw.ring))
-            time.sleep(max(0.0, t_wall + 0.1 * (k + 1) - time.monotonic()))  # 10 Hz, real time
+        synth.publish_descent(bus, traj, world, K, PAVED, corrupt_at=30)
         time.sleep(1.5)
         odos = odo.drain()
         assert len(odos) >= 55, f"{len(odos)} odometry messages for 67 sweeps; drops {mapping.stats.snapshot()[1]}"

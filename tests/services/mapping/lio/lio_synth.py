@@ -275,3 +275,37 @@ class ConstantMotion(Trajectory):
         t = np.asarray(t, np.float64)
         p = self.p0 + t[..., None] * self.v
         return rot_z(self.yaw_rate * t), p
+
+
+def publish_descent(bus, traj, world, K, label: int, corrupt_at: int | None = None, t0: float = 0.3,
+                    t1: float = 7.0) -> None:
+    """Publish a descent on a real bus in real time: IMU batches, 900-column sweeps and a constant
+    `label` mask (320x240, intrinsics K) every 0.1 s of [t0, t1). At sweep `corrupt_at`, bad input
+    mid-flight: 500 NaN points and an empty sweep before it."""
+    import time
+
+    from shared_schema import messages as m
+    from shared_schema.keys import IMU, LIDAR_POINTS, VISION_MASK
+
+    pub_imu, pub_pts, pub_mask = bus.publisher(IMU), bus.publisher(LIDAR_POINTS), bus.publisher(VISION_MASK)
+    time.sleep(1.0)  # the subscriptions propagate
+    st, gy, ac = imu_samples(traj, 0.0, t1 + 0.2)
+    info = m.CameraInfo(320, 240, K, np.zeros(5))
+    mask = np.full((240, 320), label, np.uint8)
+    sent, t_wall = 0, time.monotonic()
+    for k, ts in enumerate(np.arange(t0, t1, 0.1)):
+        sw = lidar_sweep(world, traj, ts, n_cols=900, seed=k)
+        end_ns = int(round((ts + 0.1) * 1e9))
+        j = int(np.searchsorted(st, end_ns, side="right"))
+        pub_imu.put(m.ImuBatch("imu", st[sent:j], gy[sent:j], ac[sent:j]))
+        sent = j
+        pub_mask.put(m.LabelMask.from_labels(mask, stamp_ns=end_ns, seq=k, info=info, class_digest="x", model="const"))
+        xyz = sw.xyz
+        if k == corrupt_at:
+            xyz = xyz.copy()
+            xyz[:500] = np.nan
+            pub_pts.put(m.PointCloud(sw.stamp_ns - 1, 999, "lidar", np.zeros((0, 3), "f4"), np.zeros(0, "f4"),
+                                     np.zeros(0, "i4"), np.zeros(0, "u2")))
+        pub_pts.put(m.PointCloud(sw.stamp_ns, k, "lidar", xyz, np.zeros(len(xyz), "f4"),
+                                 sw.t_offset_ns.astype(np.int32), sw.ring))
+        time.sleep(max(0.0, t_wall + 0.1 * (k + 1) - time.monotonic()))  # 10 Hz, real time
