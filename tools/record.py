@@ -557,6 +557,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     try:
         st = replay(session, args.file, rate=rate, keys=keys, loops=None if args.loop else 1, stop=stop,
                     remap_vehicle=args.remap_vehicle, salvage=args.salvage)
+        if not stop.is_set():
+            # let the last messages leave before the session closes: a fast replay on a loaded
+            # machine lost its tail when the process exited at once (fresh-clone CI)
+            time.sleep(0.5)
     finally:
         session.close()
     log.info("replayed %d messages in %.2f s (%d loops, at worst %.1f ms behind)",

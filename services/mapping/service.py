@@ -80,12 +80,12 @@ class FusionSettings(StrictModel):
 class SitesSettings(StrictModel):
     rate_hz: float = Field(2.0, gt=0, le=20)
     search_radius_m: float = Field(30.0, gt=0)  # search the map within this distance of the vehicle
-    # SiteSearchConfig fields. 20 sites for the ground station and SELECT's choice. Roughness 2 cm
-    # and bumps 5 cm (the search's own defaults, 5 and 10 cm, are for raw clouds): on the voxel
-    # map they halved the unsafe picks against the simulator's truth (eval_sites: 4 -> 2 of 32;
-    # 1 -> 4 missed), and a closed-loop trial landed on a 6.8 cm bump with the looser ones.
-    search: dict[str, Any] = Field(default_factory=lambda: {"top_k": 20, "max_sigma_z_m": 0.02,
-                                                            "bump_height_m": 0.05})
+    # SiteSearchConfig fields; 20 sites for the ground station and SELECT's choice. Tighter
+    # roughness (max_sigma_z_m 0.02, bump_height_m 0.05) halved unsafe picks in eval_sites (4 -> 2
+    # of 32, missed 1 -> 4) and two eval trials landed on 6.8/9.6 cm bumps with these defaults,
+    # but with them the split-host rig's world gave no site at all: not the default until a
+    # closed-loop evaluation says how many landings they cost.
+    search: dict[str, Any] = Field(default_factory=lambda: {"top_k": 20})
     # the site flight is landing on (flight/state target) is re-tested in every search, whatever
     # its rank: the passing candidate nearest to it within this radius is published as `target`
     target_radius_m: float = Field(1.0, ge=0)

@@ -32,7 +32,7 @@ def test_trial_configs_load_with_each_service_class(tmp_path):
     assert "udpin://0.0.0.0:14600" in files["flight"].read_text()
     mapping = load_config(files["mapping"], MappingConfig)
     assert mapping.sites.search["footprint_radius_m"] == 1.0, "the site search uses the simulated vehicle's footprint"
-    assert mapping.sites.search["max_sigma_z_m"] == 0.02, "and keeps the service's other search defaults"
+    assert mapping.sites.search["top_k"] == 20, "and keeps the service's other search defaults"
     assert load_config(files["vision"], VisionConfig).calibration == mapping.calibration is not None
 
 

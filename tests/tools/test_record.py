@@ -343,5 +343,5 @@ def test_cli_record_until_sigint_then_replay_fast(router_endpoint, client_settin
         r = subprocess.run([sys.executable, "-m", "tools.record", "replay", str(out), "--fast", "--connect",
                             router_endpoint], cwd=REPO, env=subprocess_env, capture_output=True, text=True, timeout=20)
         assert r.returncode == 0, r.stderr
-        got = sink.wait(len(pairs), 5.0)
+        got = sink.wait(len(pairs), 10.0)
     assert [(k, d) for k, d, _ in got] == pairs
