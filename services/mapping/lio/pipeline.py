@@ -70,7 +70,9 @@ class LioConfig:
     # map is started over at the held pose (0: never). The map is then in a frame the prior has
     # left (the pose follows the prior, the map does not), and every later match is refused too:
     # an eval trial with gusts refused 231 sweeps in a row and its site map stopped growing.
-    rebuild_after_rejections: int = 10
+    # Off by default: at 30 m the split-host rig's flights refuse often enough that rebuilding
+    # (and dropping the site map with it) left no site at all (fresh-clone CI).
+    rebuild_after_rejections: int = 0
     seed: int = 0
 
 

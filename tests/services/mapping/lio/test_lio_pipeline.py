@@ -138,7 +138,7 @@ def test_rejected_registrations_fall_back_to_the_external_pose():
         pipe.add_prior(t_ns, p + sig * rng.standard_normal(3), rot_to_quat_xyzw(R), cov)
 
     imu = dict(accel_bias=(2.0, -1.5, 0.0))
-    cfg = dict(registration=RegistrationConfig(max_correction_m=0.01))
+    cfg = dict(registration=RegistrationConfig(max_correction_m=0.01), rebuild_after_rejections=10)
     pipe = LioPipeline(_config(traj, **cfg))
     res, truth = synth.run_pipeline(pipe, world, traj, 0.3, 6.0, n_cols=400, prior_fn=prior, imu_kwargs=imu)
     d = np.array([r.T_map_body[:3, 3] for r in res]) - np.array(truth)[:, :3, 3]
