@@ -31,8 +31,16 @@ from services.runtime import LivelinessWatcher, ZenohSettings, open_session
 from services.runtime.config import dump_toml
 from shared_schema import Keys, decode_as
 from shared_schema import messages as msg
-from shared_schema.keys import (FLIGHT_STATE, MAPPING_MAP, MAPPING_ODOMETRY, MAPPING_SITES, SIM_TOUCHDOWN, SIM_TRUTH,
-                                VISION_CANDIDATES, VISION_TRACK)
+from shared_schema.keys import (
+    FLIGHT_STATE,
+    MAPPING_MAP,
+    MAPPING_ODOMETRY,
+    MAPPING_SITES,
+    SIM_TOUCHDOWN,
+    SIM_TRUTH,
+    VISION_CANDIDATES,
+    VISION_TRACK,
+)
 
 log = logging.getLogger(__name__)
 

@@ -96,6 +96,10 @@ class MissionConfig:
     search_leg_m: float = 20.0  # expanding-square spacing / lawnmower row spacing
     search_extent_m: float = 120.0  # half-size of the searched square around the origin
     waypoint_tolerance_m: float = 2.0
+    # the pattern is flown by velocity, v_xy = gain * (waypoint - position) clipped to
+    # max_xy_speed_m_s: a position setpoint let the autopilot fly its own (higher) speed, the
+    # camera footprints stopped overlapping and the site map had gaps (split-host rig)
+    search_xy_gain_per_s: float = 0.8
     max_search_rounds: int = 3
     candidate_min_area_m2: float = 4.0
     candidate_min_area_px: int = 400  # used when a candidate has no ground area
@@ -197,7 +201,8 @@ class MissionConfig:
         R = np.asarray(self.camera_R_bodyxy_camxy, dtype=float)
         if R.shape != (2, 2) or not np.all(np.isfinite(R)):
             raise MissionConfigError("mission.camera_R_bodyxy_camxy: must be a finite 2x2 matrix")
-        for name in ("search_leg_m", "waypoint_tolerance_m", "candidate_distance_scale_m", "alt_tolerance_m"):
+        for name in ("search_leg_m", "waypoint_tolerance_m", "candidate_distance_scale_m", "alt_tolerance_m",
+                     "search_xy_gain_per_s"):
             if getattr(self, name) <= 0:
                 raise MissionConfigError(f"mission.{name}: must be > 0")
         if not self.map_alt_m < self.search_alt_m:
@@ -1348,7 +1353,6 @@ class Mission:
             if self._wp_index >= len(self._waypoints):
                 return
             wp = self._search_origin + self._waypoints[self._wp_index]
-        z = (self._home_z or 0.0) + c.search_alt_m
         if self._height() < c.search_alt_m - c.alt_tolerance_m:
             # below the search altitude (a search after a failed approach starts low): climb in
             # place first; a diagonal climb flew into a 12 m tree crown in the evaluation
@@ -1357,7 +1361,9 @@ class Mission:
             wp = self._search_climb_xy
         else:
             self._search_climb_xy = None
-        self._emit(PositionSetpoint(np.array([wp[0], wp[1], z]), yaw_rad=self._search_yaw))
+        v_xy = clip_norm(c.search_xy_gain_per_s * (wp - pos[:2]), c.max_xy_speed_m_s)
+        vz = self._alt_hold_vz(c.search_alt_m, c.max_up_speed_m_s, c.max_down_speed_m_s)
+        self._velocity(np.array([v_xy[0], v_xy[1], vz]), self._search_yaw)
 
     def _choose_candidate(self) -> tuple[CandidateInfo, np.ndarray] | None:
         c = self.cfg

@@ -91,7 +91,7 @@ class SiteSearchConfig:
     min_edge_distance_m: float | None = None  # None: candidate radius
     grid_cell_m: float = 0.2  # edge / obstacle grid
     unobserved_gap_m: float = 0.3  # empty gaps narrower than ~2x this inside a region are filled
-    edge_min_class_fraction: float = 0.5  # a grid cell belongs to the region above this share
+    edge_min_class_fraction: float = 0.5  # a grid cell belongs to the region above this share of its labelled points
     other_landable_is_edge: bool = True  # False: other landable classes do not end a region
     min_label_confidence: float = 0.0  # points below are treated as unlabelled
     sigma_floor_m: float = 0.005
@@ -370,8 +370,13 @@ class _MapGrids:
         else:
             cnt = self.count_label[sorted(LANDABLE)].sum(axis=0)
         nx, ny = self.grid.shape
-        occupied = self.count_all > 0
-        member = occupied & (cnt >= cfg.edge_min_class_fraction * np.maximum(self.count_all, 1))
+        # the share is of the cell's labelled points: unlabelled ones (seen by the LiDAR, never
+        # by the camera) are no evidence of another class. Counted against the region they cut
+        # a camera-covered pad into islands (a 14 m pad at 6 m gave only near_edge rejections);
+        # a cell with no labelled point is unobserved, an edge unless a narrow gap below
+        labelled = self.count_label.sum(axis=0)
+        occupied = labelled > 0
+        member = occupied & (cnt >= cfg.edge_min_class_fraction * np.maximum(labelled, 1))
         member = member.reshape(nx, ny)
         r = int(math.ceil(cfg.unobserved_gap_m / self.grid.cell_m))
         if r > 0:

@@ -12,8 +12,8 @@ import sys
 import time
 from pathlib import Path
 
-from support.net import free_port
 from secure_bus import Net, render
+from support.net import free_port
 
 from services.runtime import ZenohSettings, open_session
 from shared_schema import Keys

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support.net import free_port
 from secure_bus import Net, render
+from support.net import free_port
 
 from services.runtime import (
     Bus,

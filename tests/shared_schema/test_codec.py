@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-import math
-
 import msgpack
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from support.strategies import assert_same, message_strategy
 
 from shared_schema import SchemaError, decode, decode_as, encode, registry
 from shared_schema import messages as m
-from support.strategies import assert_same, message_strategy
 
 ALL = sorted(registry().items())
 

@@ -137,8 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n", type=int, default=20)
     p.add_argument("--json")
     args = p.parse_args(argv)
-    from services.vision.service import SegmentationConfig
     from services.vision.segmenter import read_model_metadata
+    from services.vision.service import SegmentationConfig
 
     model = SegmentationConfig().model
     sizes = [(512, 1024), (1024, 2048)]

@@ -39,7 +39,7 @@ from .imu import Imu
 from .lidar import Lidar
 from .mavlink_vehicle import ServerConfig, SimVehicleServer
 from .scenario import Scenario, ScenarioError, load_scenario
-from .vehicle import GnssNoise, MultirotorSim, WindModel, quat_to_rotmat
+from .vehicle import GnssNoise, MultirotorSim, WindModel
 from .world import SimWorld
 
 log = logging.getLogger(__name__)

@@ -84,7 +84,8 @@ def observe(settings, vehicle_id: str, out: Path, stop: threading.Event) -> None
                 "map", stamp_ns=m.stamp_ns, n_points=int(len(m.points)))),
             sub(session, keys.topic(MAPPING_SITES), msg.LandingSites, lambda m: w.write(
                 "sites", stamp_ns=m.stamp_ns, map_stamp_ns=m.map_stamp_ns, n_sites=len(m.sites),
-                n_map_points=m.n_map_points, no_site_reason=m.no_site_reason)),
+                n_map_points=m.n_map_points, no_site_reason=m.no_site_reason,
+                rejected={k: int(v) for k, v in m.rejected.items() if v})),
             sub(session, keys.topic(SIM_TOUCHDOWN), msg.SimTouchdown, lambda m: w.write(
                 "touchdown", position=[float(v) for v in m.position_m], safe=bool(m.safe), reason=m.reason,
                 vertical_speed_mps=float(m.vertical_speed_mps))),

@@ -9,6 +9,7 @@ import sys
 import time
 
 from support.net import free_port
+
 from services.runtime import Bus, Fifo, LivelinessWatcher, open_session
 from shared_schema import Keys
 from shared_schema import messages as m

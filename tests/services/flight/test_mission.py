@@ -304,10 +304,28 @@ def test_takeoff_then_search_at_search_altitude():
     r.alive("vision", "mapping")
     r.run_until(lambda r: r.phase == M.SEARCH, 20, "search")
     assert r.mission._height() >= r.cfg.takeoff_alt_m - r.cfg.alt_tolerance_m
-    r.run(8)
-    sp = r.of(M.PositionSetpoint)[-1]
-    assert sp.p_map[2] == pytest.approx(r.cfg.search_alt_m), "search flies at search altitude"
-    assert r.vehicle.pos[2] == pytest.approx(r.cfg.search_alt_m, abs=0.5)
+    r.run(15)
+    assert r.vehicle.pos[2] == pytest.approx(r.cfg.search_alt_m, abs=0.5), "search flies at search altitude"
+
+
+def test_search_pattern_is_flown_within_the_speed_limit():
+    # a position setpoint let the autopilot fly the pattern at its own speed (5 m/s in the
+    # split-host rig for a 1 m/s limit): the camera footprints stopped overlapping
+    cfg = M.MissionConfig(**FAST, max_xy_speed_m_s=1.5, search_leg_m=10.0, search_extent_m=20.0)
+    r = Rig(cfg)
+    r.alive("vision", "mapping")
+    r.run_until(lambda r: r.phase == M.SEARCH, 20, "search")
+    t0, p0 = r.t, r.vehicle.pos[:2].copy()
+    speeds = []
+    while r.t - t0 < 30:
+        out = r.tick()
+        sp = [c for c in out if isinstance(c, M.VelocitySetpoint)]
+        assert sp and not any(isinstance(c, M.PositionSetpoint) for c in out), "the search flies by velocity"
+        speeds.append(float(np.hypot(*sp[-1].v_map[:2])))
+    assert max(speeds) <= cfg.max_xy_speed_m_s + 1e-9, f"search commanded {max(speeds):.2f} m/s"
+    moved = float(np.linalg.norm(r.vehicle.pos[:2] - p0))
+    assert moved >= 10.0, f"moved only {moved:.1f} m along the pattern in 30 s at 1.5 m/s"
+    assert r.vehicle.pos[2] == pytest.approx(cfg.search_alt_m, abs=0.5)
 
 
 # ---- search ----------------------------------------------------------------------------------
@@ -401,9 +419,11 @@ def test_search_from_low_climbs_in_place_before_flying_the_pattern():
     start = r.vehicle.pos[:2].copy()
     while r.mission._height() < cfg.search_alt_m - cfg.alt_tolerance_m:
         out = r.tick()
-        sp = [c for c in out if isinstance(c, M.PositionSetpoint)]
+        sp = [c for c in out if isinstance(c, M.VelocitySetpoint)]
         if r.mission._height() < cfg.search_alt_m - cfg.alt_tolerance_m:  # as the mission saw it this tick
-            assert sp and np.allclose(sp[-1].p_map[:2], start, atol=1e-6), "climbs over where it was"
+            # towards where it was, never towards the waypoint
+            assert sp and np.hypot(*sp[-1].v_map[:2]) <= 0.8 * 0.2 + 1e-6, "climbs over where it was"
+            assert sp[-1].v_map[2] > 0
         assert r.t < 60
     assert np.linalg.norm(r.vehicle.pos[:2] - start) < 0.2
     r.run(5.0)

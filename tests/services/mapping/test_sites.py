@@ -201,6 +201,27 @@ def test_near_edge_rejected():
     assert reason_at(pts, lab, (-0.4, 0.0), cfg=cfg)[0] == "passed"
 
 
+def test_unlabelled_points_do_not_cut_the_region_but_unobserved_ground_is_an_edge():
+    # a camera-covered pad whose cells hold twice as many LiDAR-only (unlabelled) points as
+    # labelled ones: unlabelled points are no evidence of another class (the split-host rig's
+    # 14 m pad gave only near_edge rejections when they counted against the region)
+    paved = cloud(-3, 3, -3, 3, label=PAVED, seed=21)
+    lidar_only = cloud(-3, 3, -3, 3, label=-1, density=2 * DENSITY, seed=22)
+    pts, lab = merge(paved, lidar_only)
+    name, ev = reason_at(pts, lab, (0.0, 0.0))
+    assert name == "passed", f"pad centre rejected for {name} (edge {ev.edge_distance_m[0]:.2f} m)"
+    assert abs(ev.edge_distance_m[0] - 3.0) < 0.3, f"edge distance {ev.edge_distance_m[0]:.2f} m, want ~3 (the pad's)"
+    # the same LiDAR-only ground beyond the camera's view (x > 3) is unobserved: an edge
+    beyond = cloud(3, 6, -3, 3, label=-1, density=2 * DENSITY, seed=23)
+    pts2, lab2 = merge((pts, lab), beyond)
+    name, ev = reason_at(pts2, lab2, (2.6, 0.0))
+    assert name == "near_edge", f"0.4 m from ground the camera never saw: {name}"
+    # and a cell's share is of its labelled points: grass in the majority ends the pad there
+    grass = cloud(1.5, 3, -3, 3, label=GRASS, density=2 * DENSITY, seed=24)
+    pts3, lab3 = merge((pts, lab), grass)
+    assert reason_at(pts3, lab3, (1.1, 0.0))[0] == "near_edge"
+
+
 def test_gear_heading_along_ridge_in_search():
     ridge = lambda x, y: np.where(np.abs(y) < 0.05, 0.06, 0.0)  # noqa: E731
     pts, lab = cloud(-2, 2, -2, 2, ridge, noise=0.01, density=400, seed=16)

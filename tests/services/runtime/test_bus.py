@@ -7,11 +7,11 @@ import time
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from support.strategies import assert_same, message_strategy
 
 from services.runtime import Bus, Fifo, Latest, Stats, open_session
 from shared_schema import TOPICS, Keys
 from shared_schema import messages as m
-from support.strategies import assert_same, message_strategy
 
 
 def _wait(pred, timeout_s=5.0):

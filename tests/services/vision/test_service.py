@@ -10,6 +10,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+from support.toy_models import bright_is_paved_model
 
 from services.runtime import Bus, Fifo, open_session
 from services.vision.service import VisionConfig, VisionService
@@ -17,7 +18,6 @@ from shared_schema import Keys
 from shared_schema import messages as m
 from shared_schema.classes import GRASS, PAVED
 from shared_schema.keys import CAMERA_IMAGE, VISION_CANDIDATES, VISION_MASK, VISION_PREVIEW
-from support.toy_models import bright_is_paved_model
 
 H, W = 96, 128
 K = np.array([[100.0, 0, W / 2], [0, 100.0, H / 2], [0, 0, 1]])

@@ -3,18 +3,18 @@
 from __future__ import annotations
 
 import signal
-from pathlib import Path
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
+from support.net import free_port
 
 from services.runtime import Bus, LivelinessWatcher, open_session
 from shared_schema import Keys
 from shared_schema.keys import CAMERA_IMAGE, IMU, LIDAR_POINTS, SIM_TRUTH
 from tools.sim.runner import TruthBuffer
-from support.net import free_port
 
 
 def test_truth_buffer_interpolates_position_and_attitude():

@@ -33,14 +33,14 @@ height = 96
 rate_hz = 2.0
 
 [lidar]
-n_beams = 16
+n_beams = 24
 n_columns = 450
 rate_hz = 5.0
 
 [[features]]
 type = "pad"
-center_m = [6.0, 4.0]
-size_m = [8.0, 8.0]
+center_m = [5.0, 3.0]
+size_m = [14.0, 14.0]
 """
 
 

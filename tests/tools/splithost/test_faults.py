@@ -124,6 +124,9 @@ def test_mapping_restart_rebuilds_the_map_and_mapping_lost_lands_in_place(netns_
         # a map worth losing: snapshots growing, sites published
         big = ev.wait(lambda e: e["n_points"] >= 30_000, 30, kind="map")
         assert big is not None, f"the map never grew to 30k points: {[e['n_points'] for e in ev.all('map')]}"
+        site = ev.wait(lambda e: e["n_sites"] > 0, 60, kind="sites")
+        assert site is not None, ("the map never gave a landing site: "
+                                  f"{[(e['n_map_points'], e['rejected']) for e in ev.all('sites')][-3:]}")
         before = ev.all("map")[-1]["n_points"]
 
         # restart (SIGKILL + start): HOLD while gone, resume once back; the map starts again from nothing
