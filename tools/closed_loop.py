@@ -33,6 +33,7 @@ from shared_schema import Keys, decode_as
 from shared_schema import messages as msg
 from shared_schema.keys import (
     FLIGHT_STATE,
+    FLIGHT_TELEMETRY,
     MAPPING_MAP,
     MAPPING_ODOMETRY,
     MAPPING_SITES,
@@ -96,6 +97,12 @@ class TrialResult:
     dist_to_chosen_nominal_m: float | None  # same with the LIO frame taken as the start pose (adds LIO drift)
     lio_offset_at_select_m: list[float] | None  # truth minus LIO position while the site was chosen
     lio_offset_at_touchdown_m: list[float] | None  # same over the 3 s before touchdown (its change: LIO drift in FINAL)
+    # the autopilot's position error (estimate - truth, world axes) at touchdown less the same
+    # while the site was chosen: the simulated GNSS random walk over the landing, which moves the
+    # touchdown by as much (no sensor here fixes x/y over a featureless pad); and the distance to
+    # the chosen site with that walk taken out: the system's own error
+    gnss_drift_m: list[float] | None
+    dist_to_chosen_less_gnss_drift_m: float | None
     dist_to_area_centre_m: float | None
     area_centre_world: list[float] | None
     any_safe_site_exists: bool
@@ -122,6 +129,7 @@ class _Watch:
         self.truth: list[np.ndarray] = []
         self.truth_stamps: list[int] = []
         self.odometry: list[tuple[int, np.ndarray]] = []  # (stamp_ns, LIO position)
+        self.telemetry: list[tuple[int, np.ndarray]] = []  # (stamp_ns, autopilot position, map frame)
         self.touchdowns: list[msg.SimTouchdown] = []
         self.sites: msg.LandingSites | None = None
         self.snapshot: msg.MapSnapshot | None = None
@@ -135,18 +143,41 @@ class _Watch:
     def lio_to_world_offset(self, t0_ns: int, t1_ns: int) -> np.ndarray | None:
         """Median (truth - LIO) position over the odometry stamped in [t0_ns, t1_ns]: where the
         LIO map frame sat in the world then (its rotation is held to the autopilot's)."""
+        return self.truth_offset(self.odometry, t0_ns, t1_ns)
+
+    def truth_offset(self, series, t0_ns: int, t1_ns: int) -> np.ndarray | None:
+        """Median (truth - p) over the (stamp_ns, p) of `series` stamped in [t0_ns, t1_ns]."""
         if not self.truth_stamps:
             return None
         ts = np.asarray(self.truth_stamps)
         tp = np.asarray(self.truth)
         d = []
-        for st, p in self.odometry:
+        for st, p in list(series):
             if t0_ns <= st <= t1_ns:
                 i = int(np.clip(np.searchsorted(ts, st), 1, len(ts) - 1))
                 j = i if abs(ts[i] - st) < abs(ts[i - 1] - st) else i - 1
                 if abs(ts[j] - st) <= 100_000_000:
                     d.append(tp[j] - p)
         return np.median(np.asarray(d), axis=0) if d else None
+
+
+def _save_trace(path: Path, w: _Watch) -> None:
+    """The trial's time series (stamps ns; positions in the world for truth, the map frame for
+    LIO and the autopilot) and phase changes, for looking into a landing after the fact."""
+
+    def series(rows):
+        rows = list(rows)
+        return (np.array([r[0] for r in rows], np.int64),
+                np.array([r[1] for r in rows], float).reshape(-1, 3))
+
+    odo_t, odo_p = series(w.odometry)
+    tel_t, tel_p = series(w.telemetry)
+    phases = [(s.stamp_ns, s.phase) for _, s in w.states]
+    keep = [i for i, (_, p) in enumerate(phases) if i == 0 or p != phases[i - 1][1]]
+    np.savez_compressed(path, truth_t=np.asarray(w.truth_stamps, np.int64), truth_p=np.asarray(w.truth, float).reshape(-1, 3),
+                        odo_t=odo_t, odo_p=odo_p, tel_t=tel_t, tel_p=tel_p,
+                        phase_t=np.array([phases[i][0] for i in keep], np.int64),
+                        phase=np.array([phases[i][1] for i in keep]))
 
 
 def _sub(session, key: str, cls, fn):
@@ -237,6 +268,8 @@ def run_trial(out: str | Path, opts: TrialOptions) -> TrialResult:
             _sub(router, keys.topic(SIM_TRUTH), msg.SimTruth, w.add_truth),
             _sub(router, keys.topic(MAPPING_ODOMETRY), msg.Odometry,
                  lambda m: w.odometry.append((m.stamp_ns, np.asarray(m.position_m, float)))),
+            _sub(router, keys.topic(FLIGHT_TELEMETRY), msg.Telemetry,
+                 lambda m: w.telemetry.append((m.stamp_ns, np.asarray(m.position_m, float)))),
             _sub(router, keys.topic(SIM_TOUCHDOWN), msg.SimTouchdown, w.touchdowns.append),
             _sub(router, keys.topic(MAPPING_SITES), msg.LandingSites, lambda m: setattr(w, "sites", m)),
             _sub(router, keys.topic(MAPPING_MAP), msg.MapSnapshot, lambda m: setattr(w, "snapshot", m)),
@@ -298,6 +331,7 @@ def run_trial(out: str | Path, opts: TrialOptions) -> TrialResult:
         router.close()
     res = _result(out, opts, w, outcome, final_phase, duration, health)
     (out / "result.json").write_text(json.dumps(asdict(res), indent=2))
+    _save_trace(out / "trace.npz", w)
     try:
         _picture(out, opts, w, res)
     except Exception as e:  # the picture is a convenience; the result stands without it
@@ -350,6 +384,14 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
     td = w.touchdowns[-1] if w.touchdowns else None
     off_td = None if td is None else w.lio_to_world_offset(td.stamp_ns - 3_000_000_000, td.stamp_ns)
     td_xy = np.asarray(td.position_m, float) if td is not None else None
+    drift = less_drift = None
+    if td is not None and final_start_ns is not None and chosen_w is not None:
+        tel_world = [(st, to_world(p)) for st, p in w.telemetry]
+        b0 = w.truth_offset(tel_world, final_start_ns - 10_000_000_000, final_start_ns)
+        b1 = w.truth_offset(tel_world, td.stamp_ns - 1_000_000_000, td.stamp_ns)
+        if b0 is not None and b1 is not None:
+            drift = (b0 - b1)[:2]  # (estimate - truth) at touchdown less the same at selection
+            less_drift = float(np.hypot(*(td_xy[:2] + drift - chosen_w[:2])))
     centre = _area_centre(safemap, float(td_xy[0]), float(td_xy[1])) if td is not None else None
     drops = {k: dict(h.drops) for k, h in health.items()}
     return TrialResult(
@@ -366,6 +408,7 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
             np.hypot(*(td_xy[:2] - chosen_nominal[:2]))),
         lio_offset_at_select_m=None if offset is None else offset.round(3).tolist(),
         lio_offset_at_touchdown_m=None if off_td is None else off_td.round(3).tolist(),
+        gnss_drift_m=None if drift is None else drift.round(3).tolist(), dist_to_chosen_less_gnss_drift_m=less_drift,
         dist_to_area_centre_m=None if centre is None else float(np.hypot(td_xy[0] - centre[0], td_xy[1] - centre[1])),
         area_centre_world=None if centre is None else [round(centre[0], 3), round(centre[1], 3)],
         any_safe_site_exists=bool(safemap.safe.any()), aborts=aborts, duration_s=round(duration, 1), drops=drops,

@@ -17,7 +17,7 @@ import logging
 import threading
 import time
 from collections import deque
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -39,6 +39,7 @@ from shared_schema.keys import (
 
 from .fusion import SemanticVoxelMap, label_points
 from .lio.pipeline import LioConfig, LioPipeline
+from .lio.registration import RegistrationConfig
 from .sites import SiteSearchConfig, SiteSearchResult, search_sites
 
 log = logging.getLogger(__name__)
@@ -67,6 +68,11 @@ class LioSettings(StrictModel):
     # it follows the autopilot there, 0.06 m over FINAL (tests/tools/test_closed_loop.py world)
     prior_position_std_m: float = Field(0.2, gt=0)
     prior_attitude_std_deg: float = Field(2.0, gt=0)
+    # which axes the prior holds: "xy_yaw" always (the LiDAR keeps z, roll, pitch), or only the
+    # "degenerate" ones. Degenerate-only let the LIO frame wander 0.6-2 m from the autopilot's
+    # over rolling grass while a site was mapped, and the touchdown missed it by 0.3-0.5 m
+    # (tests/tools/test_closed_loop.py, trace.npz); see RegistrationConfig.prior_axes
+    prior_axes: Literal["degenerate", "xy_yaw"] = "xy_yaw"
     imu_wait_s: float = Field(0.1, ge=0, le=1.0)  # how long a sweep waits for the IMU that covers it
 
 
@@ -219,7 +225,8 @@ class MappingService(Service):
         return LioConfig(T_body_lidar=self.calib.matrix("T_body_lidar"), T_body_imu=self.calib.matrix("T_body_imu"),
                          time_offset_lidar_to_imu_ns=self.calib.time_offset_lidar_to_imu_ns, voxel_m=s.voxel_m,
                          map_radius_m=s.map_radius_m, max_features=s.max_features, max_range_m=s.max_range_m,
-                         min_range_m=s.min_range_m, plane_max_thickness_m=s.plane_max_thickness_m)
+                         min_range_m=s.min_range_m, plane_max_thickness_m=s.plane_max_thickness_m,
+                         registration=RegistrationConfig(prior_axes=s.prior_axes))
 
     # ---- inputs -----------------------------------------------------------------------------
     def _feed_inputs(self) -> None:
@@ -301,7 +308,8 @@ class MappingService(Service):
                            angular_velocity_radps=np.asarray(res.angular_velocity_body_rad_s, float),
                            covariance=np.asarray(res.covariance, float),
                            # degenerate: the pose is not held on some axis, by the LiDAR nor by the
-                           # autopilot prior; degenerate_axes: what the LiDAR alone did not see
+                           # autopilot prior; degenerate_axes: what the LiDAR did not hold (did
+                           # not see, or, with lio.prior_axes "xy_yaw", left to the prior)
                            degenerate=bool(res.degenerate and not res.prior_used),
                            degenerate_axes=[_LIO_AXIS_NAMES.get(a, a) for a in res.degenerate_axes],
                            n_features=int(res.n_features))

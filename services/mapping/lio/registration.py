@@ -46,6 +46,23 @@ class RegistrationConfig:
     min_residuals: int = 30
     max_correction_m: float = 1.5
     max_correction_rad: float = 0.2
+    # where an external pose (the autopilot's) is given, which axes it holds:
+    # "degenerate": only those the LiDAR does not constrain (eigen-subspace below degeneracy_ratio);
+    # "xy_yaw": x, y and yaw always (the LiDAR keeps z, roll, pitch and what else it constrains).
+    # Over gently rolling ground the LiDAR "constrains" x/y just above the threshold, with the
+    # confidence of thousands of correlated residuals: the LIO frame wandered 2 m from the
+    # autopilot's in a climb and 0.6 m while a site was mapped (closed-loop trace), and the
+    # landing missed the mapped site by as much.
+    prior_axes: str = "degenerate"
+
+    def __post_init__(self) -> None:
+        if self.prior_axes not in PRIOR_AXES:
+            raise ValueError(f"RegistrationConfig.prior_axes: {self.prior_axes!r} not in {PRIOR_AXES}")
+
+
+PRIOR_AXES = ("degenerate", "xy_yaw")
+# error-state order [rot_x, rot_y, rot_z, x, y, z]: what the LiDAR keeps under "xy_yaw"
+_LIDAR_KEEPS_XY_YAW = np.diag([1.0, 1.0, 0.0, 0.0, 0.0, 1.0])
 
 
 @dataclass
@@ -119,7 +136,8 @@ def iterated_update(
         P_pred: (15,15) predicted error-state covariance.
         feats_body: (N,3) float64, m, deskewed feature points in the body frame at the reference time.
         vmap: the local map (planes), map frame.
-        prior: optional external pose, applied in degenerate directions only.
+        prior: optional external pose, applied in degenerate directions (and, with
+            cfg.prior_axes "xy_yaw", on x, y and yaw whatever the LiDAR sees).
     """
     x = pred.copy()
     Pinv = np.linalg.inv(P_pred)
@@ -154,6 +172,8 @@ def iterated_update(
             S = np.diag([1.0 / L] * 3 + [1.0] * 3)
             Sinv = np.diag([L] * 3 + [1.0] * 3)
             Hs = S @ H @ S
+            if prior is not None and cfg.prior_axes == "xy_yaw":  # those axes are left to the prior
+                Hs = _LIDAR_KEEPS_XY_YAW @ Hs @ _LIDAR_KEEPS_XY_YAW
             lam, V = np.linalg.eigh(Hs / float(w.sum()))
             deg = lam < cfg.degeneracy_ratio
             Vg = V[:, ~deg]

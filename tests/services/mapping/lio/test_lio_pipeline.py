@@ -156,3 +156,33 @@ def test_rejected_registrations_fall_back_to_the_external_pose():
     assert not any(r.map_rebuilt for r in res2), "no map rebuild without an external pose to anchor it"
     d2 = np.array([r.T_map_body[:3, 3] for r in res2]) - np.array(truth2)[:, :3, 3]
     assert np.linalg.norm(d2[-1, :2]) >= 2 * np.linalg.norm(d[-1, :2]), "the external pose made no difference"
+
+
+@pytest.mark.parametrize("axes", ["degenerate", "xy_yaw"])
+def test_prior_axes_decide_who_holds_x_y_over_structure(axes):
+    # over clutter the LiDAR constrains every axis; the autopilot's position is 0.5 m off in x
+    # (a GNSS bias). "degenerate": the LiDAR holds x/y, the bias is ignored; "xy_yaw": the LIO
+    # frame follows the autopilot in x/y (and yaw) while the LiDAR still holds the height.
+    from services.mapping.lio.geometry import rot_to_quat_xyzw
+    from services.mapping.lio.registration import RegistrationConfig
+
+    traj = synth.Trajectory(t_hover=0.5, t_end=4.0, z0=8.0, z_end=5.0, dx=2.0, dy=1.0, yaw_end=0.3)
+    world = synth.cluttered_world(seed=1)
+    bias, sig = np.array([0.5, 0.0, 0.0]), 0.2
+
+    def prior(pipe, t_ns):
+        R, p = traj.pose(t_ns * 1e-9)
+        pipe.add_prior(t_ns, p + bias, rot_to_quat_xyzw(R), np.diag([sig**2] * 3 + [np.radians(2.0) ** 2] * 3))
+
+    pipe = LioPipeline(_config(traj, registration=RegistrationConfig(prior_axes=axes)))
+    res, truth = synth.run_pipeline(pipe, world, traj, 0.3, 4.5, n_cols=400, prior_fn=prior)
+    d = np.array([r.T_map_body[:3, 3] for r in res]) - np.array(truth)[:, :3, 3]
+    late = d[len(d) // 2:]
+    assert len(res) >= 30 and pipe.stats["registration_rejected"] == 0
+    assert np.max(np.abs(late[:, 2])) <= 0.1, f"height error up to {np.max(np.abs(late[:, 2])):.3f} m"
+    if axes == "degenerate":
+        assert np.max(np.abs(late[:, 0])) <= 0.15, f"x follows the biased prior: {np.max(np.abs(late[:, 0])):.2f} m"
+    else:
+        assert np.all(np.abs(late[:, 0] - bias[0]) <= 0.15), f"x does not follow the prior: {late[:, 0].round(2)}"
+        assert np.max(np.abs(late[:, 1])) <= 0.15
+        assert all(r.prior_used and {"x", "y", "rot_z"} <= set(r.degenerate_axes) for r in res[1:])
