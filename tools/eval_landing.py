@@ -58,6 +58,13 @@ def report(results: list[dict]) -> str:
              f"worlds with no safe site: {len(nosite)}, of which not landed: {len(nosite_ok)}"]
     if d.size:
         lines.append(f"touchdown to chosen site: mean {d.mean():.3f} m, variance {d.var():.4f} m^2, max {d.max():.3f} m")
+    own = np.array([r["dist_to_chosen_less_gnss_drift_m"] for r in landed
+                    if r.get("dist_to_chosen_less_gnss_drift_m") is not None])
+    walk = np.array([float(np.hypot(*r["gnss_drift_m"])) for r in landed if r.get("gnss_drift_m") is not None])
+    if own.size:
+        lines.append(f"same with the autopilot's GNSS walk over the landing taken out (the system's own error): "
+                     f"mean {own.mean():.3f} m, variance {own.var():.4f} m^2, max {own.max():.3f} m; "
+                     f"the walk: mean {walk.mean():.3f} m, max {walk.max():.3f} m")
     if dc.size:
         lines.append(f"touchdown to the safe area's centre: mean {dc.mean():.2f} m, max {dc.max():.2f} m")
     phases: dict[str, list[float]] = {}
@@ -66,13 +73,14 @@ def report(results: list[dict]) -> str:
             phases.setdefault(p, []).append(t)
     lines.append("time per phase (mean s): " + ", ".join(f"{p} {np.mean(v):.1f}" for p, v in phases.items()))
     lines.append("")
-    lines.append("| # | scenario | seed | outcome | safe | d_site m | d_centre m | aborts | s |")
-    lines.append("|---|---|---|---|---|---|---|---|---|")
+    lines.append("| # | scenario | seed | outcome | safe | d_site m | d_site less GNSS walk m | d_centre m | aborts | s |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|")
     for i, r in enumerate(results):
         def f(v, fmt):
             return "-" if v is None else format(v, fmt)
         lines.append(f"| {i} | {r['scenario']} | {r['seed']} | {r['outcome']} | {f(r['touchdown_safe'], '')} | "
-                     f"{f(r['dist_to_chosen_m'], '.3f')} | {f(r['dist_to_area_centre_m'], '.2f')} | {r['aborts']} | "
+                     f"{f(r['dist_to_chosen_m'], '.3f')} | {f(r.get('dist_to_chosen_less_gnss_drift_m'), '.3f')} | "
+                     f"{f(r['dist_to_area_centre_m'], '.2f')} | {r['aborts']} | "
                      f"{r['duration_s']:.0f} |")
     return "\n".join(lines)
 

@@ -33,6 +33,7 @@ mission watches telemetry for ``landed``.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import logging
 import math
@@ -777,16 +778,24 @@ class Mission:
         off = self._lio_offset()
         if off is None:
             return self._odom.position_map
-        if self.cfg.final_position == "lio":
+        if self.cfg.final_position == "lio" or self._final_offset is None:
             return self._pos() + off
+        return self._pos() + self._final_offset
+
+    def _check_final_offset(self) -> None:
+        """FINAL, "held_offset": hold the LIO-minus-autopilot offset from the first one known
+        (normally the selection's) and say so once when the two frames move apart."""
+        off = self._lio_offset()
+        if off is None or self.cfg.final_position == "lio":
+            return
         if self._final_offset is None:
             self._final_offset = off
-        elif not self._frame_shift_noticed and np.linalg.norm(off[:2] - self._final_offset[:2]) > \
-                self.cfg.final_frame_shift_warn_m:
+            return
+        shift = float(np.linalg.norm(off[:2] - self._final_offset[:2]))
+        if not self._frame_shift_noticed and shift > self.cfg.final_frame_shift_warn_m:
             self._frame_shift_noticed = True
-            self._notice("warning", f"LIO and autopilot frames moved {np.linalg.norm(off[:2] - self._final_offset[:2]):.2f} m "
-                                    "apart in FINAL; flying on the offset held since the site was chosen")
-        return self._pos() + self._final_offset
+            self._notice("warning", f"LIO and autopilot frames moved {shift:.2f} m apart in FINAL; "
+                                    "flying on the offset held since the site was chosen")
 
     def _odom_ok(self) -> bool:
         return self._fresh(self._odom, self.cfg.odometry_max_age_s) and not self._odom.degenerate
@@ -813,12 +822,12 @@ class Mission:
             return self._pos()
         if t_s <= h[0][0]:
             return h[0][1]
-        items = list(h)
-        for (t0, p0), (t1, p1) in zip(reversed(items[:-1]), reversed(items[1:]), strict=True):
-            if t0 <= t_s:
-                a = 0.0 if t1 <= t0 else min(1.0, (t_s - t0) / (t1 - t0))
-                return p0 + a * (p1 - p0)
-        return h[-1][1]
+        if t_s >= h[-1][0]:
+            return h[-1][1]
+        i = bisect.bisect_right(h, t_s, key=lambda e: e[0])  # h[i-1].t <= t_s < h[i].t
+        (t0, p0), (t1, p1) = h[i - 1], h[i]
+        a = 0.0 if t1 <= t0 else (t_s - t0) / (t1 - t0)
+        return p0 + a * (p1 - p0)
 
     def _on_telemetry(self, ev: Telemetry) -> None:
         pos = _vec(ev.position_map, 3, "telemetry.position_map")
@@ -1483,6 +1492,7 @@ class Mission:
             self._velocity(np.zeros(3), self._site.yaw_rad)
             return
         self._odom_bad_since = None
+        self._check_final_offset()
         p = self._final_pos()
         err = self._site.position[:2] - p[:2]
         dist = float(np.linalg.norm(err))

@@ -81,6 +81,13 @@ def _yaw_from_quat(q: np.ndarray) -> float:
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
+def _captured_s(stamp_ns: int, now: float, max_age_s: float = 2.0) -> float:
+    """The mission-clock time a message was captured: `now` less its age from the stamp (wall
+    clocks on both computers), the age clipped to [0, max_age_s] against clock steps."""
+    age_s = min(max((time.time_ns() - stamp_ns) / 1e9, 0.0), max_age_s)
+    return now - age_s
+
+
 class FlightService(Service):
     name = "flight"
     config_class = FlightConfig
@@ -184,21 +191,19 @@ class FlightService(Service):
                                            longitude_deg=m.longitude_deg, altitude_amsl_m=m.altitude_amsl_m))
             return to_mission_telemetry(m, now)
         if kind == "odometry":
-            age_s = min(max((time.time_ns() - m.stamp_ns) / 1e9, 0.0), 2.0)  # sweep to now (wall clocks)
             return mi.Odometry(now, np.asarray(m.position_m, float), _yaw_from_quat(m.quat_xyzw), m.degenerate,
-                               captured_s=now - age_s)
+                               captured_s=_captured_s(m.stamp_ns, now))
         if kind == "candidates":
             return mi.Candidates(now, m.seq, m.width, m.height, [
                 mi.CandidateInfo(id=c.id, class_id=c.class_id, area_px=c.area_px, area_m2=c.area_m2,
                                  centroid_px=np.asarray(c.centroid_px, float), bbox_xywh=np.asarray(c.bbox_xywh, float))
                 for c in m.candidates], altitude_m=m.altitude_m)
         if kind == "track":
-            age_s = min(max((time.time_ns() - m.stamp_ns) / 1e9, 0.0), 2.0)  # capture to now (wall clocks)
             return mi.Track(now, m.state, None if m.offset_m is None else np.asarray(m.offset_m, float),
                             None if m.offset_px is None else np.asarray(m.offset_px, float), m.reacquired, m.score,
                             m.request_id,
                             offset_map=None if m.ground_offset_map_m is None else np.asarray(m.ground_offset_map_m, float),
-                            captured_s=now - age_s)
+                            captured_s=_captured_s(m.stamp_ns, now))
         if kind == "sites":
             def site(s: msg.LandingSite) -> mi.Site:
                 return mi.Site(np.asarray(s.position_m, float), s.score, s.yaw_rad, s.class_id)

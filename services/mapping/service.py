@@ -119,13 +119,6 @@ class MappingConfig(ServiceConfig):
     snapshot: SnapshotSettings = Field(default_factory=SnapshotSettings)
 
 
-def _quat_to_R(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
 class PoseHistory:
     """Recent body poses; `at(t)` interpolates (translation linear, rotation nearest of the two
     bracketing poses by time) and refuses times outside the history by more than `slack_ns`."""

@@ -18,18 +18,7 @@ from collections import deque
 
 import numpy as np
 
-
-def quat_xyzw_to_R(q) -> np.ndarray:
-    x, y, z, w = (float(v) for v in q)
-    n = x * x + y * y + z * z + w * w
-    if not np.isfinite(n) or n < 1e-12:
-        raise ValueError(f"quaternion {q!r} has no rotation")
-    s = 2.0 / n
-    return np.array([
-        [1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)],
-        [s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)],
-        [s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)],
-    ])
+from shared_schema.rotation import quat_xyzw_to_rot
 
 
 def ground_offset_map(center_px, K, R_map_camera: np.ndarray, height_m: float,
@@ -59,7 +48,7 @@ class AttitudeHistory:
         self._items: deque[tuple[int, np.ndarray]] = deque(maxlen=maxlen)
 
     def add(self, stamp_ns: int, quat_xyzw) -> None:
-        R = quat_xyzw_to_R(quat_xyzw)  # raises on a zero or non-finite quaternion
+        R = quat_xyzw_to_rot(quat_xyzw)  # raises on a zero or non-finite quaternion
         with self._lock:
             if self._items and stamp_ns < self._items[-1][0]:
                 return  # out of order: keep the history sorted

@@ -47,8 +47,10 @@ def test_suite_mixes_random_adversarial_and_wind():
 def test_report_computes_table2_figures():
     base = dict(scenario="x", seed=1, phase_durations_s={"FINAL": 10.0}, aborts=0, duration_s=100.0,
                 dist_to_area_centre_m=1.0, any_safe_site_exists=True)
-    rs = [dict(base, outcome="landed", touchdown_safe=True, dist_to_chosen_m=d) for d in (0.01, 0.03)]
+    rs = [dict(base, outcome="landed", touchdown_safe=True, dist_to_chosen_m=d, gnss_drift_m=[w, 0.0],
+               dist_to_chosen_less_gnss_drift_m=d / 2) for d, w in ((0.01, 0.1), (0.03, 0.3))]
     rs.append(dict(base, outcome="timeout", touchdown_safe=None, dist_to_chosen_m=None, any_safe_site_exists=False))
     text = report(rs)
     assert "mean 0.020 m, variance 0.0001" in text, text
     assert "on safe ground: 2 of 2" in text and "not landed: 1" in text
+    assert "own error): mean 0.010 m" in text and "walk: mean 0.200 m, max 0.300 m" in text, text

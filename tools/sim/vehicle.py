@@ -40,6 +40,8 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from shared_schema.rotation import quat_xyzw_to_rot
+
 logger = logging.getLogger(__name__)
 
 GRAVITY_M_S2 = 9.80665
@@ -56,23 +58,7 @@ class VehicleInputError(ValueError):
 # --------------------------------------------------------------------------------------------
 
 
-def quat_to_rotmat(q_xyzw: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a unit quaternion.
-
-    q_xyzw: shape (4,), float, unit quaternion (x, y, z, w).
-    Returns shape (3, 3) float64, ``v_a = R v_b`` for ``q`` = a <- b.
-    """
-    x, y, z, w = (float(c) for c in q_xyzw)
-    xx, yy, zz = x * x, y * y, z * z
-    xy, xz, yz = x * y, x * z, y * z
-    wx, wy, wz = w * x, w * y, w * z
-    return np.array(
-        [
-            [1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy)],
-            [2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx)],
-            [2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)],
-        ]
-    )
+quat_to_rotmat = quat_xyzw_to_rot  # the shared helper (shared_schema.rotation)
 
 
 def rotmat_to_quat(R: np.ndarray) -> np.ndarray:

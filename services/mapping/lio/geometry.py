@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from shared_schema.rotation import quat_xyzw_to_rot  # noqa: F401 (re-exported for the LIO core)
+
 _EPS = 1e-12
 
 
@@ -58,18 +60,6 @@ def so3_log(R: np.ndarray) -> np.ndarray:
             axis = -axis
         return theta * axis
     return theta / (2.0 * np.sin(theta)) * w
-
-
-def quat_xyzw_to_rot(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3,3) of a quaternion ``quat_xyzw`` (4,) (normalised here)."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / max(float(np.linalg.norm(q)), _EPS)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def rot_to_quat_xyzw(R: np.ndarray) -> np.ndarray:

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from services.vision.ground import AttitudeHistory, ground_offset_map, quat_xyzw_to_R
+from services.vision.ground import AttitudeHistory, ground_offset_map
+from shared_schema.rotation import quat_xyzw_to_rot
 
 # the simulator's nadir camera: optical z = body -z, image x = body -y, image y = body -x
 R_BODY_CAMERA = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
@@ -29,17 +30,17 @@ def project(ground_off_xy, h, R_map_body):
 
 
 def test_quaternion_matches_euler_rotation():
-    R = quat_xyzw_to_R(quat(0.0, 0.0, math.pi / 2))
+    R = quat_xyzw_to_rot(quat(0.0, 0.0, math.pi / 2))
     np.testing.assert_allclose(R @ [1.0, 0, 0], [0, 1.0, 0], atol=1e-12)  # body x -> north at yaw 90 deg
-    R = quat_xyzw_to_R(quat(0.1, -0.2, 0.7))
+    R = quat_xyzw_to_rot(quat(0.1, -0.2, 0.7))
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
     with pytest.raises(ValueError):
-        quat_xyzw_to_R([0, 0, 0, 0])
+        quat_xyzw_to_rot([0, 0, 0, 0])
 
 
 @pytest.mark.parametrize("rpy_deg", [(0, 0, 0), (0, 10, 0), (-8, 6, 35), (5, -12, -120)])
 def test_ground_offset_recovers_the_ground_point_under_tilt(rpy_deg):
-    R = quat_xyzw_to_R(quat(*np.radians(rpy_deg)))
+    R = quat_xyzw_to_rot(quat(*np.radians(rpy_deg)))
     h, truth = 30.0, np.array([3.0, -1.5])
     px = project(truth, h, R)
     got = ground_offset_map(px, K, R @ R_BODY_CAMERA, h)
@@ -50,7 +51,7 @@ def test_ground_offset_recovers_the_ground_point_under_tilt(rpy_deg):
 
 
 def test_ground_offset_refuses_rays_that_miss_the_ground():
-    R = quat_xyzw_to_R(quat(0.0, math.radians(80), 0.0))  # camera looks almost at the horizon
+    R = quat_xyzw_to_rot(quat(0.0, math.radians(80), 0.0))  # camera looks almost at the horizon
     assert ground_offset_map((212.0, 120.0), K, R @ R_BODY_CAMERA, 30.0) is None
     assert ground_offset_map((212.0, 120.0), K, R_BODY_CAMERA, float("nan")) is None
     assert ground_offset_map((212.0, 120.0), K, R_BODY_CAMERA, 0.0) is None
@@ -63,7 +64,7 @@ def test_attitude_history_picks_nearest_within_gap():
     h.add(1_100_000_000, quat(0, 0, 1.0))
     h.add(1_050_000_000, quat(0, 0, 2.0))  # out of order: ignored
     R = h.at(1_090_000_000, max_gap_ns=50_000_000)
-    np.testing.assert_allclose(R, quat_xyzw_to_R(quat(0, 0, 1.0)))
-    np.testing.assert_allclose(h.at(1_020_000_000, 50_000_000), quat_xyzw_to_R(quat(0, 0, 0.0)))
+    np.testing.assert_allclose(R, quat_xyzw_to_rot(quat(0, 0, 1.0)))
+    np.testing.assert_allclose(h.at(1_020_000_000, 50_000_000), quat_xyzw_to_rot(quat(0, 0, 0.0)))
     assert h.at(2_000_000_000, 50_000_000) is None
     assert AttitudeHistory().at(0, 10) is None
