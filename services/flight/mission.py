@@ -148,10 +148,9 @@ class MissionConfig:
     descent_slow_height_m: float = 2.5
     land_handover_height_m: float = 0.8  # below: Land (the autopilot touches down)
     site_match_radius_m: float = 1.0
-    # abort when score < ratio * score at selection; 0: off. Off by default: the score (eq. 5) is
-    # a product of three floored reciprocals, and on safe ground it moves 2-3x as the map refines
-    # (closed loop: 3.8e5 -> 1.8e5 on a pad); validity is mapping's hard tests, re-run on the site.
-    site_score_drop_ratio: float = 0.0
+    # no abort on a falling score: the score (eq. 5) is a product of three floored reciprocals
+    # and on safe ground moves 2-3x as the map refines (closed loop: 3.8e5 -> 1.8e5 on a pad);
+    # validity is mapping's hard tests, re-run on the site in every search
     site_miss_limit: int = 2  # consecutive landing_sites without the site -> abort
     site_clear_radius_m: float = 2.0  # hazards closer than this (+ their radius) -> abort
     odometry_max_age_s: float = 1.0  # FINAL flies on telemetry corrected by the last odometry
@@ -636,7 +635,6 @@ class Mission:
         self._proposed: Site | None = None
         self._awaiting = False
         self._site: Site | None = None
-        self._site_score0 = 0.0
         self._site_origin: np.ndarray | None = None  # where the FINAL site was when chosen
         self._search_climb_xy: np.ndarray | None = None  # SEARCH below its altitude: climb here first
         self._final_offset: np.ndarray | None = None  # LIO minus autopilot, held through FINAL
@@ -1181,9 +1179,6 @@ class Mission:
                                   f"from where it was chosen ({self._site_misses} updates)")
             return
         self._site_misses = 0
-        if self.cfg.site_score_drop_ratio > 0 and match.score < self.cfg.site_score_drop_ratio * self._site_score0:
-            self._abort_final(f"site score fell from {self._site_score0:.3g} to {match.score:.3g}")
-            return
         yaw = self._site.yaw_rad
         self._site = dataclasses.replace(match, yaw_rad=yaw)  # refined position, same landing yaw
 
@@ -1276,7 +1271,6 @@ class Mission:
         if site is None:
             self._emit(Land())
             return
-        self._site_score0 = float(site.score)
         self._site_origin = np.asarray(site.position, dtype=float)[:2].copy()
         self._final_offset = self._lio_offset()  # the frame the site was chosen in
         self._final_near = self._final_transit_up = False

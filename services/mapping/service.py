@@ -219,7 +219,8 @@ class MappingService(Service):
                          time_offset_lidar_to_imu_ns=self.calib.time_offset_lidar_to_imu_ns, voxel_m=s.voxel_m,
                          map_radius_m=s.map_radius_m, max_features=s.max_features, max_range_m=s.max_range_m,
                          min_range_m=s.min_range_m, plane_max_thickness_m=s.plane_max_thickness_m,
-                         registration=RegistrationConfig(prior_axes=s.prior_axes))
+                         registration=RegistrationConfig(prior_axes=s.prior_axes),
+                         init_from_prior=s.use_autopilot_prior)
 
     # ---- inputs -----------------------------------------------------------------------------
     def _feed_inputs(self) -> None:

@@ -15,6 +15,7 @@ import logging
 import os
 import signal
 import socket
+import sys
 import threading
 import time
 from pathlib import Path
@@ -36,12 +37,26 @@ log = logging.getLogger(__name__)
 HEALTH_TOPIC_SUFFIX = "health"
 
 
+class _StderrHandler(logging.StreamHandler):
+    """A StreamHandler on whatever sys.stderr is when a record is written, not when the handler
+    was made (a replaced or closed stderr, e.g. pytest's per-test capture, made every later log
+    line from a bus thread a "Logging error: I/O operation on closed file")."""
+
+    @property
+    def stream(self):  # type: ignore[override]
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
+
+
 def setup_logging(level: str = "INFO", service: str = "lars") -> None:
     root = logging.getLogger()
     if getattr(root, "_lars_configured", False):
         root.setLevel(level)
         return
-    handler = logging.StreamHandler()
+    handler = _StderrHandler()
     handler.setFormatter(logging.Formatter(f"%(asctime)s {service}[%(process)d] %(levelname)s %(name)s: %(message)s"))
     root.handlers[:] = [handler]
     root.setLevel(level)

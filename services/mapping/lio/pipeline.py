@@ -15,7 +15,7 @@ import numpy as np
 
 from .deskew import deskew
 from .features import ring_curvature, ring_order, select_plane_features
-from .geometry import make_T, quat_xyzw_to_rot, rot_to_quat_xyzw
+from .geometry import make_T, quat_xyzw_to_rot, rot_to_quat_xyzw, so3_log
 from .imu import ImuBuffer, ImuNoise, NavState, propagate, static_init
 from .registration import PosePrior, RegistrationConfig, UpdateResult, iterated_update
 from .voxel_map import VoxelMap
@@ -47,6 +47,10 @@ class LioConfig:
     initial_quat_xyzw: tuple[float, float, float, float] | None = None  # else from gravity, yaw 0
     initial_position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     initial_velocity_m_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # start at the external pose (position and attitude) when one is at hand at initialisation,
+    # instead of initial_position_m and gravity-levelled yaw 0: a restart in flight then maps in
+    # the frame the vehicle flies in (the autopilot's), not a new one at (0, 0, 0) 6 m up
+    init_from_prior: bool = False
     imu_gap_ns: int = 50_000_000  # a longer hole in the IMU stream flags the sweep
     max_imu_extrapolation_ns: int = 500_000_000  # beyond: sweep dropped as "imu_stale"
     # features (eq. 2)
@@ -348,19 +352,29 @@ class LioPipeline:
         if sel.sum() < c.init_min_samples or t[sel][-1] > t_ref:
             return False
         R0 = None if c.initial_quat_xyzw is None else quat_xyzw_to_rot(np.asarray(c.initial_quat_xyzw))
+        p0 = np.asarray(c.initial_position_m, np.float64)
+        v0 = np.asarray(c.initial_velocity_m_s, np.float64)
+        prior = self._current_prior(int(t[sel][-1])) if c.init_from_prior else None
+        if prior is not None:
+            R0, p0 = prior.R_map_body.copy(), prior.p_map_m.copy()
+            v0 = self._prior_velocity(int(t[sel][-1]))
+            self.stats["initialised_from_prior"] += 1
         R, bg, ba, static = static_init(t[sel], g[sel], a[sel], c.gravity_m_s2, R0)
-        if not static:
+        if prior is not None:
+            # in flight the mean rate and specific force hold the motion, not the biases (a
+            # smooth turn passes the static test): the gyro bias is the mean rate less the
+            # prior's turn rate over the window, the accel bias is left to the filter
+            bg = g[sel].mean(axis=0) - self._prior_rate(int(t[sel][0]), int(t[sel][-1]))
+            ba = np.zeros(3)
+        elif not static:
             logger.warning("LIO initialised from IMU samples that do not look static")
             self.stats["init_not_static"] += 1
-        self._state = NavState(
-            int(t[sel][-1]),
-            R,
-            np.asarray(c.initial_position_m, np.float64),
-            np.asarray(c.initial_velocity_m_s, np.float64),
-            bg,
-            ba,
-        )
+        self._state = NavState(int(t[sel][-1]), R, p0, v0, bg, ba)
         self._P = np.diag([1e-4, 1e-4, 1e-6] + [1e-6] * 3 + [1e-2] * 3 + [1e-5] * 3 + [1e-2] * 3)
+        if prior is not None:  # in flight: velocity from the prior's track, attitude as good as the prior's
+            C = np.linalg.inv(prior.information)
+            self._P[0:3, 0:3], self._P[3:6, 3:6] = C[0:3, 0:3], C[3:6, 3:6]
+            self._P[6:9, 6:9] = np.eye(3) * 0.25
         self._imu.prune_before(self._state.stamp_ns)
         self.stats["initialised"] += 1
         return True
@@ -378,6 +392,29 @@ class LioPipeline:
         if gap:
             self.stats["imu_gaps"] += 1
         return pred, P, traj, gap
+
+    def _prior_velocity(self, t_ref: int, span_ns: int = 500_000_000) -> np.ndarray:
+        """Velocity (3,) m/s from the external poses of the last `span_ns` before t_ref (a line
+        fit through their positions); zero with fewer than two over at least 0.1 s."""
+        pts = [(ts, pr.p_map_m) for ts, pr in self._priors if t_ref - span_ns <= ts <= t_ref + self.cfg.prior_max_age_ns]
+        if len(pts) < 2 or pts[-1][0] - pts[0][0] < 100_000_000:
+            return np.zeros(3)
+        tt = np.array([p[0] for p in pts], np.float64) * 1e-9
+        P = np.array([p[1] for p in pts])
+        tt -= tt.mean()
+        return (tt @ (P - P.mean(axis=0))) / float(tt @ tt)
+
+    def _prior_rate(self, t0: int, t1: int) -> np.ndarray:
+        """Body angular rate (3,) rad/s between the external poses nearest t0 and t1 (zero
+        without two poses at least 0.1 s apart within prior_max_age_ns of those times)."""
+        if not self._priors:
+            return np.zeros(3)
+        ta, a = min(self._priors, key=lambda e: abs(e[0] - t0))
+        tb, b = min(self._priors, key=lambda e: abs(e[0] - t1))
+        age = self.cfg.prior_max_age_ns
+        if abs(ta - t0) > age or abs(tb - t1) > age or tb - ta < 100_000_000:
+            return np.zeros(3)
+        return so3_log(a.R_map_body.T @ b.R_map_body) / ((tb - ta) * 1e-9)
 
     def _current_prior(self, t_ref: int) -> PosePrior | None:
         best = None

@@ -785,7 +785,6 @@ def _in_final_low(r: Scenario, height_m: float = 4.0) -> None:
     "spoil, reason",
     [
         ("vanish", "no longer in landing_sites"),
-        ("score", "score fell"),
         ("retest", "failed the re-test: slope"),
         ("moved", "no longer in landing_sites"),
         ("person", "person entered"),
@@ -793,7 +792,7 @@ def _in_final_low(r: Scenario, height_m: float = 4.0) -> None:
     ],
 )
 def test_final_aborts_and_climbs_when_the_site_becomes_invalid(spoil, reason):
-    r = Scenario(M.MissionConfig(**FAST, site_score_drop_ratio=0.5) if spoil == "score" else None)
+    r = Scenario()
     alt_site = M.Site(r.site_lio() + np.array([15.0, 0.0, 0.0]), 4.0, 0.0)
     r.extra_sites = [alt_site]
     _in_final_low(r)
@@ -801,9 +800,6 @@ def test_final_aborts_and_climbs_when_the_site_becomes_invalid(spoil, reason):
         r.publish_sites = False
         r.send(M.LandingSites(r.t, [alt_site], n_map_points=5000))
         r.send(M.LandingSites(r.t, [alt_site], n_map_points=5000))
-    elif spoil == "score":
-        r.site_score = 2.0  # from 10: below half
-        r.tick()
     elif spoil == "retest":  # still listed, but mapping's re-test of the target says it fails now
         r.publish_sites = False
         for _ in range(2):

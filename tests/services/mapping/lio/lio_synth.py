@@ -234,14 +234,15 @@ def run_pipeline(
     seed=0,
     lidar_clock_lag_ns=0,
     R_imu_body=None,
+    t_imu0=0.0,
 ):
-    """Feed IMU (from t=0) and sweeps [t_start, t_stop) to ``pipe``; returns (results, truth T list).
+    """Feed IMU (from t=t_imu0) and sweeps [t_start, t_stop) to ``pipe``; returns (results, truth T list).
 
     ``lidar_clock_lag_ns``: the LiDAR clock reads this much less than the IMU clock. ``R_imu_body``
     (3,3): IMU samples are given in an IMU frame rotated from the body by this rotation.
     """
     imu_kwargs = imu_kwargs or {}
-    ts, gy, ac = imu_samples(traj, 0.0, t_stop + 0.2, seed=seed, **imu_kwargs)
+    ts, gy, ac = imu_samples(traj, t_imu0, t_stop + 0.2, seed=seed, **imu_kwargs)
     if R_imu_body is not None:
         gy, ac = gy @ R_imu_body.T, ac @ R_imu_body.T
     results, truth = [], []

@@ -186,3 +186,42 @@ def test_prior_axes_decide_who_holds_x_y_over_structure(axes):
         assert np.all(np.abs(late[:, 0] - bias[0]) <= 0.15), f"x does not follow the prior: {late[:, 0].round(2)}"
         assert np.max(np.abs(late[:, 1])) <= 0.15
         assert all(r.prior_used and {"x", "y", "rot_z"} <= set(r.degenerate_axes) for r in res[1:])
+
+
+@pytest.mark.parametrize("from_prior", [True, False])
+def test_a_restart_in_flight_starts_at_the_external_pose(from_prior):
+    # the mapping service restarted while the vehicle descends at 1-2 m/s, 8 m up, east of the
+    # take-off and yawed, with the service's prior settings (x, y, yaw held by the autopilot's
+    # pose). With init_from_prior the new LIO starts where the autopilot says (velocity from its
+    # recent track) and maps in its frame; without, at (0, 0, 0) yaw 0, the map 8 m off.
+    from services.mapping.lio.geometry import rot_to_quat_xyzw
+    from services.mapping.lio.registration import RegistrationConfig
+
+    traj = synth.Trajectory(t_hover=0.5, t_end=6.5, z0=10.0, z_end=4.0, dx=6.0, dy=2.0, yaw_end=0.8)
+    world = synth.cluttered_world(seed=1)
+    rng = np.random.default_rng(3)
+
+    def prior(pipe, t_ns):
+        R, p = traj.pose(t_ns * 1e-9)
+        pipe.add_prior(t_ns, p + 0.05 * rng.standard_normal(3), rot_to_quat_xyzw(R),
+                       np.diag([0.2**2] * 3 + [np.radians(2.0) ** 2] * 3))
+
+    pipe = LioPipeline(LioConfig(T_body_lidar=synth.T_BODY_LIDAR, init_from_prior=from_prior,
+                                 registration=RegistrationConfig(prior_axes="xy_yaw")))
+    for t in np.arange(2.4, 3.0, 0.1):  # the autopilot's telemetry before the restart
+        prior(pipe, int(t * 1e9))
+    res, truth = synth.run_pipeline(pipe, world, traj, 3.0, 5.0, n_cols=400, prior_fn=prior, t_imu0=2.8)
+    truth = np.array(truth)
+    assert len(res) >= 15
+    d = np.array([r.T_map_body[:3, 3] for r in res]) - truth[:, :3, 3]
+    if from_prior:
+        assert pipe.stats["initialised_from_prior"] == 1
+        assert np.linalg.norm(d[0]) <= 0.35, f"first pose {np.linalg.norm(d[0]):.2f} m from the truth"
+        xy = np.linalg.norm(d[:, :2], axis=1)
+        assert np.max(xy) <= 0.5, f"x/y error up to {np.max(xy):.2f} m in the 2 s after the restart"
+        assert np.max(np.abs(d[:, 2])) <= 0.3, f"height error up to {np.max(np.abs(d[:, 2])):.2f} m"
+        yaw = np.array([np.arctan2(r.T_map_body[1, 0], r.T_map_body[0, 0]) for r in res])
+        assert np.max(np.abs(yaw - np.arctan2(truth[:, 1, 0], truth[:, 0, 0]))) <= np.radians(3.0)
+    else:
+        assert pipe.stats["initialised_from_prior"] == 0
+        assert np.linalg.norm(d[0]) >= 5.0, "without the prior the restart starts a frame at the origin"
