@@ -799,6 +799,12 @@ class SimVehicleServer:
     step_callback: called after every physics step with the ``VehicleTruth`` (keep it cheap).
     """
 
+    @property
+    def time_offset_s(self) -> float:
+        """The tick clock's reading (``now_s``) at physics time 0: physics time t happened at
+        ``t + time_offset_s`` on that clock. It grows by what a lag skip skipped."""
+        return 0.0 if self._t0 is None else float(self._t0)
+
     def __init__(
         self,
         sim: MultirotorSim,

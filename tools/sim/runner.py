@@ -193,7 +193,10 @@ class SimService(Service):
                                  seed=seed + 7, initial_xy_map_m=(scn.start.x_m, scn.start.y_m),
                                  initial_yaw_rad=np.radians(scn.start.yaw_deg))
         self.truthbuf = TruthBuffer()
-        self.server = SimVehicleServer(self.sim, ServerConfig(target_host=cfg.mavlink_host, target_port=cfg.mavlink_port),
+        # catch up up to 2 s of physics after a stall rather than skip it: a real vehicle does
+        # not pause when the computer watching it does (0.25 s skipped 8 s in 100 s on 2 cores)
+        self.server = SimVehicleServer(self.sim, ServerConfig(target_host=cfg.mavlink_host, target_port=cfg.mavlink_port,
+                                                              max_catchup_s=2.0),
                                        step_callback=self.truthbuf.add)
         self.server.open()
         self.truthbuf.add(self.sim.truth())
@@ -225,7 +228,12 @@ class SimService(Service):
         return time.monotonic() - self.t_start
 
     def stamp(self, sim_t_s: float) -> int:
-        return self.epoch_ns + int(round(sim_t_s * 1e9))
+        """Wall-clock ns of physics time sim_t_s: the host clock at which the vehicle was there,
+        as a sensor driver stamps. Physics time itself falls behind when the vehicle server skips
+        a lag (the machine stalled the loop); stamps in physics time then fell behind the
+        autopilot's telemetry (stamped on arrival) by 8 s in 100 s on a busy machine, and vision
+        matched frames to attitudes and the mission aged tracks by seconds wrong."""
+        return self.epoch_ns + int(round((sim_t_s + self.server.time_offset_s) * 1e9))
 
     # ---- main loop ----------------------------------------------------------------------------
     def step(self, timeout_s: float) -> None:
@@ -336,7 +344,7 @@ class SimService(Service):
             td = tds[self.seen_touchdowns]
             self.seen_touchdowns += 1
             x, y = float(td.position_map_m[0]), float(td.position_map_m[1])
-            safe, why = self.world.is_safe_landing(x, y, t_ns=self.stamp(td.time_s) - self.epoch_ns)
+            safe, why = self.world.is_safe_landing(x, y, t_ns=int(round(td.time_s * 1e9)))
             log.info("touchdown at (%.2f, %.2f), %.2f m/s, tilt %.1f deg: %s", x, y, td.vertical_velocity_m_s,
                      np.degrees(td.tilt_rad), "SAFE" if safe else f"UNSAFE ({why})")
             self.pub_touch.put(msg.SimTouchdown(self.stamp(td.time_s), np.asarray(td.position_map_m, float),

@@ -765,3 +765,22 @@ def test_battery_discharges_with_thrust():
     assert b.current_a == pytest.approx(expected_a)
     assert b.consumed_mah == pytest.approx(expected_a * 60.0 / 3.6, rel=1e-6)
     assert 0.9 < b.remaining_frac < 1.0 and b.voltage_v < v_full
+
+
+def test_a_stalled_tick_catches_up_or_skips_and_says_where_physics_time_sits():
+    # the loop driving tick() stalls 1 s: within max_catchup_s physics catches up (no skip, the
+    # offset stays); beyond it the excess is skipped and time_offset_s grows by it, so physics
+    # time + offset is still the tick clock (the runner stamps sensors with that)
+    for catchup, skipped in ((2.0, 0.0), (0.25, 0.75)):
+        sim = MultirotorSim(lambda x, y: 0.0, gnss=GnssNoise.perfect())
+        server = SimVehicleServer(sim, ServerConfig(target_port=free_udp_port(), max_catchup_s=catchup))
+        try:
+            server.tick(10.0)
+            off0 = server.time_offset_s
+            assert off0 == pytest.approx(10.0)
+            server.tick(11.0)
+            assert server.time_offset_s - off0 == pytest.approx(skipped, abs=1e-6)
+            assert sim.time_s + server.time_offset_s == pytest.approx(11.0, abs=DT)
+            assert server.stats["lag_skips"] == (1 if skipped else 0)
+        finally:
+            server.stop()
