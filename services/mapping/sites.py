@@ -344,7 +344,7 @@ class _MapGrids:
     """Class-independent grids over all (finite) points: max height and label counts per cell."""
 
     grid: _Grid
-    count_all: np.ndarray  # (nx*ny,) int64
+    count_labelled: np.ndarray  # (nx*ny,) int64, points with a label per cell
     count_label: np.ndarray  # (NUM_CLASSES, nx*ny) int64
     zmax: np.ndarray  # (nx*ny,) float64, -inf where empty
 
@@ -355,13 +355,12 @@ class _MapGrids:
         grid = _Grid.around(*_lo_hi(xy), cfg.grid_cell_m, pad, cfg.max_grid_cells)
         ncell = grid.shape[0] * grid.shape[1]
         cell = grid.flat(xy)
-        count_all = np.bincount(cell, minlength=ncell)
         lab = clean.labels
         has = lab >= 0
         count_label = np.bincount(lab[has] * ncell + cell[has], minlength=NUM_CLASSES * ncell).reshape(NUM_CLASSES, ncell)
         zmax = np.full(ncell, -np.inf)
         np.maximum.at(zmax, cell, clean.points[:, 2])
-        return _MapGrids(grid, count_all, count_label, zmax)
+        return _MapGrids(grid, count_label.sum(axis=0), count_label, zmax)
 
     def edge_distance_map(self, class_index: int, cfg: SiteSearchConfig) -> np.ndarray:
         """(nx*ny,) float32 distance, m, from each cell to the edge of the class's region."""
@@ -374,9 +373,8 @@ class _MapGrids:
         # by the camera) are no evidence of another class. Counted against the region they cut
         # a camera-covered pad into islands (a 14 m pad at 6 m gave only near_edge rejections);
         # a cell with no labelled point is unobserved, an edge unless a narrow gap below
-        labelled = self.count_label.sum(axis=0)
-        occupied = labelled > 0
-        member = occupied & (cnt >= cfg.edge_min_class_fraction * np.maximum(labelled, 1))
+        occupied = self.count_labelled > 0
+        member = occupied & (cnt >= cfg.edge_min_class_fraction * np.maximum(self.count_labelled, 1))
         member = member.reshape(nx, ny)
         r = int(math.ceil(cfg.unobserved_gap_m / self.grid.cell_m))
         if r > 0:
