@@ -36,11 +36,12 @@ FLIGHT_TELEMETRY = Topic("flight/telemetry", m.Telemetry)
 FLIGHT_TRACK_REQUEST = Topic("flight/track_request", m.TrackRequest)
 SIM_TRUTH = Topic("sim/truth", m.SimTruth)
 SIM_TOUCHDOWN = Topic("sim/touchdown", m.SimTouchdown)
+SIM_WALKER = Topic("sim/walker", m.SimWalker)  # to the simulator: send a person walking
 
 TOPICS: tuple[Topic, ...] = (
     CAMERA_IMAGE, LIDAR_POINTS, IMU, VISION_MASK, VISION_CANDIDATES, VISION_TRACK, VISION_PREVIEW,
     MAPPING_ODOMETRY, MAPPING_MAP, MAPPING_SITES, FLIGHT_STATE, FLIGHT_TELEMETRY,
-    FLIGHT_TRACK_REQUEST, SIM_TRUTH, SIM_TOUCHDOWN,
+    FLIGHT_TRACK_REQUEST, SIM_TRUTH, SIM_TOUCHDOWN, SIM_WALKER,
 )
 
 

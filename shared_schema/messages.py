@@ -393,3 +393,24 @@ class SimTouchdown(Message):
     vertical_speed_mps: float
     safe: bool
     reason: str
+
+
+@message("sim_walker")
+class SimWalker(Message):
+    """Simulator only: a person who starts walking `path_m` (map frame, m) `start_in_s` after
+    the simulator receives this, once, at `speed_mps`, and then stands at its end. How a test
+    or evaluation sends someone into the site the vehicle is landing on."""
+
+    stamp_ns: int
+    path_m: Annotated[np.ndarray, Arr(F8, ("N", 2))]
+    speed_mps: float
+    start_in_s: float = 0.0
+    height_m: float = 1.75
+
+    def validate(self) -> None:
+        _now_ok(self.stamp_ns)
+        if self.path_m.shape[0] < 2 or not np.all(np.isfinite(self.path_m)):
+            raise SchemaError("sim_walker.path_m: need at least 2 finite points")
+        if not (0.0 < self.speed_mps <= 20.0 and 0.0 <= self.start_in_s <= 3600.0 and 0.3 < self.height_m <= 2.5):
+            raise SchemaError(f"sim_walker: speed {self.speed_mps}, start_in {self.start_in_s}, height "
+                              f"{self.height_m} out of range")

@@ -1179,6 +1179,8 @@ class Mission:
                                   f"from where it was chosen ({self._site_misses} updates)")
             return
         self._site_misses = 0
+        if self._handover:
+            return  # the autopilot is landing where it was handed over: the site stays that one
         yaw = self._site.yaw_rad
         self._site = dataclasses.replace(match, yaw_rad=yaw)  # refined position, same landing yaw
 

@@ -81,6 +81,12 @@ class FusionSettings(StrictModel):
     max_voxels: int = Field(1_500_000, ge=1000)
     max_mask_age_ms: float = Field(150.0, gt=0)  # a sweep with no mask this close in time stays unlabelled
     max_range_m: float = Field(40.0, gt=0)  # only points this near the vehicle are labelled
+    # a mask seen from closer than this (median depth along the optical axis of the points it
+    # labels) is not fused; the points still are, unlabelled. The shipped segmentation model was
+    # trained on views from 5-60 m and below about 4 m calls the paved pad sand: fused, those
+    # labels cut the region under the descending vehicle and its site failed near_edge at 2-4 m
+    # (closed loop, default+gusts seed 108, three aborts in a row). 0 fuses every mask.
+    min_label_depth_m: float = Field(5.0, ge=0)
 
 
 class SitesSettings(StrictModel):
@@ -338,9 +344,15 @@ class MappingService(Service):
                 self.stats.drop("corrupt_mask", str(e))
                 img = None
             if img is not None:
-                labels[near] = label_points(points_map[near], np.linalg.inv(T_map_camera), mask.info.K,
-                                            mask.info.dist, img)
-                self.stats.count("sweeps_labelled")
+                T_camera_map = np.linalg.inv(T_map_camera)
+                labels[near] = label_points(points_map[near], T_camera_map, mask.info.K, mask.info.dist, img)
+                seen = labels >= 0
+                if f.min_label_depth_m > 0 and seen.any() and float(np.median(
+                        points_map[seen] @ T_camera_map[2, :3] + T_camera_map[2, 3])) < f.min_label_depth_m:
+                    labels[:] = -1  # too close for the model: geometry only
+                    self.stats.count("sweeps_unlabelled_too_close")
+                else:
+                    self.stats.count("sweeps_labelled")
         else:
             self.stats.count("sweeps_unlabelled")
         self.semantic.integrate(points_map[near], labels[near], centre_xyz=T_map_body[:3, 3])

@@ -28,11 +28,11 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
-from services.runtime import Latest, Service, ServiceConfig, ZenohSettings, setup_logging
+from services.runtime import Fifo, Latest, Service, ServiceConfig, ZenohSettings, setup_logging
 from services.runtime.calibration import Calibration
 from services.runtime.config import ConfigError, dump_toml, parse_config
 from shared_schema import messages as msg
-from shared_schema.keys import CAMERA_IMAGE, IMU, LIDAR_POINTS, SIM_TOUCHDOWN, SIM_TRUTH
+from shared_schema.keys import CAMERA_IMAGE, IMU, LIDAR_POINTS, SIM_TOUCHDOWN, SIM_TRUTH, SIM_WALKER
 
 from .camera import Camera
 from .imu import Imu
@@ -205,6 +205,8 @@ class SimService(Service):
         self.pub_imu = bus.publisher(IMU)
         self.pub_truth = bus.publisher(SIM_TRUTH)
         self.pub_touch = bus.publisher(SIM_TOUCHDOWN)
+        self.walker_requests: Fifo[msg.SimWalker] = Fifo(16)
+        bus.subscribe(SIM_WALKER, self.walker_requests.put)  # bus callback: queue only
         self.epoch_ns = time.time_ns()
         self.t_start = time.monotonic()
         self.next_imu_s = 0.0
@@ -264,6 +266,10 @@ class SimService(Service):
             self._truth()
             self.next_truth_s = max(self.next_truth_s + 1.0 / self.config.truth_rate_hz, t_phys)
         self._touchdowns()
+        for req in self.walker_requests.drain():
+            w = self.world.add_walker(req.path_m, req.speed_mps, t_phys + req.start_in_s, req.height_m)
+            log.info("walker %d sent along %s at %.1f m/s from t=%.1f s", w.walker_id,
+                     np.round(req.path_m, 1).tolist(), req.speed_mps, w.start_s)
         self.stop_event.wait(timeout_s)
 
     def _imu(self, t_phys: float) -> None:
@@ -314,8 +320,11 @@ class SimService(Service):
 
     def _render(self, kind: str, job: _Job) -> None:
         self.seq[kind] += 1
+        # the scene (walkers, noise streams) runs on physics time, as the touchdown verdict
+        # does; the message carries the wall-clock stamp of that moment (see `stamp`)
+        scene_ns = int(round(job.sim_t_s * 1e9))
         if kind == "camera":
-            fr = self.camera.render(self.world, job.poses, stamp_ns=job.stamp_ns)
+            fr = self.camera.render(self.world, job.poses, stamp_ns=scene_ns)
             ci = self.camera.info
             info = msg.CameraInfo(ci.width, ci.height, np.asarray(ci.K, float), np.asarray(ci.D, float), ci.frame_id)
             if self.config.camera_jpeg:
@@ -327,9 +336,9 @@ class SimService(Service):
                 m = msg.CameraImage(job.stamp_ns, self.seq[kind], "rgb8", fr.rgb, None, info)
             self.pub_cam.put(m)
         else:
-            sw = self.lidar.render(self.world, job.poses, stamp_ns=job.stamp_ns)
+            sw = self.lidar.render(self.world, job.poses, stamp_ns=scene_ns)
             t_off = np.round(sw.time_offset_s.astype(np.float64) * 1e9).astype(np.int32)
-            self.pub_lidar.put(msg.PointCloud(sw.stamp_ns, self.seq[kind], sw.frame_id, sw.xyz_m.astype(np.float32),
+            self.pub_lidar.put(msg.PointCloud(job.stamp_ns, self.seq[kind], sw.frame_id, sw.xyz_m.astype(np.float32),
                                               sw.intensity.astype(np.float32), t_off, sw.ring.astype(np.uint16)))
 
     def _truth(self) -> None:

@@ -333,7 +333,7 @@ class WalkerFeature(_Model):
     path_m: list[Vec2] = Field(min_length=2)
     speed_mps: float = Field(1.4, gt=0.0, le=20.0)
     height_m: float = Field(1.75, gt=0.3, le=2.5)
-    mode: Literal["pingpong", "loop"] = "pingpong"
+    mode: Literal["pingpong", "loop", "once"] = "pingpong"  # once: walk the path, stand at its end
     start_s: float = 0.0
 
 

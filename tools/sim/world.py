@@ -308,7 +308,10 @@ class Walker:
             return np.broadcast_to(self.path_xy[0], t_s.shape + (2,)).copy(), np.zeros(t_s.shape)
         s = np.maximum(t_s, 0.0) * self.speed_mps
         forward = np.ones(t_s.shape, dtype=bool)
-        if self.mode == "loop":
+        if self.mode == "once":  # walk the path once, then stand at its end
+            path, cum = self.path_xy, self._cum
+            s = np.minimum(s, total)
+        elif self.mode == "loop":
             closing = float(np.linalg.norm(self.path_xy[-1] - self.path_xy[0]))
             path = np.concatenate([self.path_xy, self.path_xy[:1]])
             cum = np.concatenate([self._cum, [total + closing]])
@@ -774,6 +777,15 @@ class SimWorld:
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> SimWorld:
         return cls(scenario)
+
+    def add_walker(self, path_xy: np.ndarray, speed_mps: float, start_s: float, height_m: float = 1.75,
+                   mode: str = "once") -> Walker:
+        """Add a person at run time (starting at world time start_s). The list is replaced, not
+        appended to, so a render thread iterating the old one is not disturbed."""
+        w = Walker(len(self.walkers), np.asarray(path_xy, dtype=np.float64).reshape(-1, 2), float(speed_mps),
+                   float(height_m), mode, float(start_s))
+        self.walkers = [*self.walkers, w]
+        return w
 
     # ---------------------------------------------------------------------------------------
     # construction

@@ -857,6 +857,27 @@ def test_final_site_may_be_refined_but_not_walked_away():
     assert r.phase == M.ABORTED and "moved" in r.mission.reason, r.mission.reason
 
 
+def test_final_site_is_not_refined_after_the_touchdown_handover():
+    # Once the autopilot is landing, a neighbour standing in for the site no longer moves it: the
+    # site (and the flight/state target the ground station and the evaluation read) is where the
+    # vehicle was handed over. A failed re-test still aborts.
+    r = Scenario(M.MissionConfig(**FAST, site_match_radius_m=1.0))
+    r.to_phase(M.FINAL)
+    while not r.of(M.Land):
+        r.tick()
+        assert r.phase == M.FINAL and r.t < 300, r.mission.reason
+    r.publish_sites = False
+    site = r.mission._site.position.copy()
+    r.send(M.LandingSites(r.t, [], n_map_points=5000, target_query=site,
+                          target=M.Site(site + [0.5, 0, 0], 5.0, 0.1, 2), target_reason="near_edge"))
+    r.tick()
+    assert r.phase == M.FINAL and np.allclose(r.mission._site.position, site)
+    assert np.allclose(r.mission.state().target_map, site)
+    for _ in range(r.cfg.site_miss_limit):
+        r.send(M.LandingSites(r.t, [], n_map_points=5000, target_query=site, target=None, target_reason="obstacle"))
+    assert r.phase == M.ABORTED and "obstacle" in r.mission.reason, r.mission.reason
+
+
 def test_final_single_missing_update_or_far_hazard_does_not_abort():
     r = Scenario()
     _in_final_low(r)

@@ -19,7 +19,7 @@ from services.runtime.calibration import Calibration  # noqa: E402
 from services.runtime.config import dump_toml  # noqa: E402
 from shared_schema import Keys  # noqa: E402
 from shared_schema import messages as m  # noqa: E402
-from shared_schema.classes import GRASS, PAVED  # noqa: E402
+from shared_schema.classes import GRASS, PAVED, SAND  # noqa: E402
 from shared_schema.keys import (  # noqa: E402
     FLIGHT_STATE,
     MAPPING_MAP,
@@ -58,7 +58,9 @@ def test_descent_gives_odometry_map_and_a_site(mapping, client_settings):
         bus.subscribe(MAPPING_ODOMETRY, odo.put)
         bus.subscribe(MAPPING_SITES, sites.put)
         bus.subscribe(MAPPING_MAP, maps.put)
-        synth.publish_descent(bus, traj, world, K, PAVED, corrupt_at=30)
+        # below 4.5 m the masks turn to sand, as the shipped model does out of its training range:
+        # fusion.min_label_depth_m (5 m) must keep them out of the map
+        synth.publish_descent(bus, traj, world, K, PAVED, corrupt_at=30, label_below=(4.5, SAND))
         time.sleep(1.5)
         odos = odo.drain()
         assert len(odos) >= 55, f"{len(odos)} odometry messages for 67 sweeps; drops {mapping.stats.snapshot()[1]}"
@@ -88,7 +90,14 @@ def test_descent_gives_odometry_map_and_a_site(mapping, client_settings):
         assert snaps and snaps[-1].points.shape[0] > 1000
         seen = snaps[-1].confidence > 0  # voxels the camera saw (its footprint is far smaller than the LiDAR's)
         assert seen.sum() > 500, f"only {seen.sum()} labelled voxels"
-        assert (snaps[-1].labels[seen] == PAVED).mean() > 0.99, "labelled voxels do not carry the masks' label"
+        assert (snaps[-1].labels[seen] == PAVED).mean() > 0.99, (
+            f"labelled voxels do not carry the high masks' label: {np.bincount(snaps[-1].labels[seen])}")
+        under = seen & (np.linalg.norm(snaps[-1].points[:, :2] - est[-1, :2], axis=1) <= 1.5)
+        assert under.sum() >= 30 and (snaps[-1].labels[under] == PAVED).mean() > 0.95, (
+            f"the ground under the end of the descent took the close masks' label: "
+            f"{np.bincount(snaps[-1].labels[under], minlength=SAND + 1)}")
+        counts = mapping.stats.snapshot()[0]
+        assert counts.get("sweeps_unlabelled_too_close", 0) >= 10, f"close masks not refused: {counts}"
         # the site flight lands on is re-tested by name (flight/state target), even off the list
         pub_state = bus.publisher(FLIGHT_STATE)
 

@@ -13,8 +13,11 @@ from support.net import free_port
 
 from services.runtime import Bus, LivelinessWatcher, open_session
 from shared_schema import Keys
-from shared_schema.keys import CAMERA_IMAGE, IMU, LIDAR_POINTS, SIM_TRUTH
-from tools.sim.runner import TruthBuffer
+from shared_schema import messages as msg
+from shared_schema.keys import CAMERA_IMAGE, IMU, LIDAR_POINTS, SIM_TRUTH, SIM_WALKER
+from shared_schema.rotation import quat_xyzw_to_rot
+from tools.sim.runner import TruthBuffer, calibration_for
+from tools.sim.scenario import load_scenario
 
 
 def test_truth_buffer_interpolates_position_and_attitude():
@@ -41,6 +44,8 @@ def test_sim_process_publishes_sensors_in_real_time(tmp_path, client_settings, r
         bus.subscribe(CAMERA_IMAGE, lambda m: got["cam"].append((time.time_ns(), m)))
         bus.subscribe(LIDAR_POINTS, lambda m: got["lidar"].append((time.time_ns(), m.stamp_ns, m.xyz.shape[0],
                                                                      int(m.t_offset_ns.max()), int(m.ring.max()))))
+        sweeps: list = []
+        bus.subscribe(LIDAR_POINTS, sweeps.append)
         bus.subscribe(IMU, lambda m: got["imu"].append(m))
         bus.subscribe(SIM_TRUTH, lambda m: got["truth"].append(m))
         watcher = LivelinessWatcher(s, keys)
@@ -57,6 +62,13 @@ def test_sim_process_publishes_sensors_in_real_time(tmp_path, client_settings, r
             t0 = time.monotonic()
             time.sleep(6.0)
             dt = time.monotonic() - t0
+            # a person sent on sim/walker walks 2 m towards a spot 3 m east of the vehicle and stops
+            before = list(sweeps[-5:])
+            walker = bus.publisher(SIM_WALKER)
+            time.sleep(1.0)  # the new publisher learns of the simulator's subscription
+            walker.put(msg.SimWalker(time.time_ns(), np.array([[3.0, -2.0], [3.0, 0.0]]), 2.0))
+            time.sleep(3.0)
+            person = list(sweeps[-5:])
         finally:
             proc.send_signal(signal.SIGINT)
             out, _ = proc.communicate(timeout=15)
@@ -82,6 +94,21 @@ def test_sim_process_publishes_sensors_in_real_time(tmp_path, client_settings, r
     assert st[0] - 2e9 < stamp < st[-1] + 1e9, "LiDAR and IMU stamps are not on one clock"
     frame = got["cam"][-1][1]
     assert frame.data.shape == (frame.info.height, frame.info.width, 3) and frame.data.std() > 5
+    # the person stands where it was sent: the LiDAR (a downward dome 0.1 m above the ground,
+    # which reaches the bare ground only within ~2 m) now has returns there, on the person
+    tr = got["truth"][-1]
+    T_bl = calibration_for(load_scenario("default", seed=3).resolved()).matrix("T_body_lidar")
+    R = quat_xyzw_to_rot(tr.quat_xyzw)
+
+    def returns_at_person(sws):
+        n = []
+        for sw in sws:
+            p = (np.asarray(sw.xyz, float) @ T_bl[:3, :3].T + T_bl[:3, 3]) @ R.T + tr.position_m
+            n.append(int((np.hypot(p[:, 0] - 3.0, p[:, 1]) <= 0.5).sum()))
+        return n
+
+    n_before, n_after = returns_at_person(before), returns_at_person(person)
+    assert max(n_before) <= 2 and min(n_after) >= 10, f"returns at (3, 0) per sweep: before {n_before}, after {n_after}"
     # truth: the vehicle sits still on the ground
     z = np.array([m.position_m[2] for m in got["truth"]])
     assert len(z) > 5 and np.ptp(z) < 0.01, f"{len(z)} truth messages, vehicle moved on the ground by {np.ptp(z)} m"

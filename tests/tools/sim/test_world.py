@@ -197,6 +197,23 @@ def test_walker_moves_and_blocks_sites(test_world):
     assert abs(top - expected) <= 0.01, f"walker top at {top:.3f} m, expected {expected:.3f} m"
 
 
+def test_walker_added_at_run_time_walks_once_and_stands(test_world):
+    w = test_world
+    n0 = len(w.walkers)
+    old = w.walkers
+    walker = w.add_walker(np.array([[0.0, 0.0], [4.0, 0.0]]), 2.0, start_s=10.0)
+    try:
+        assert len(w.walkers) == n0 + 1 and len(old) == n0, "the list a render thread holds must not change"
+        assert np.allclose(walker.pose_at(5_000_000_000)[0], [0.0, 0.0]), "moved before its start"
+        assert np.allclose(walker.pose_at(11_000_000_000)[0], [2.0, 0.0], atol=1e-6)
+        for t in (12, 20, 100):  # walked the 4 m path once, then stands at its end
+            assert np.allclose(walker.pose_at(t * 1_000_000_000)[0], [4.0, 0.0], atol=1e-6), t
+        ok, why = w.is_safe_landing(4.0, 0.0, footprint_radius_m=1.0, t_ns=30_000_000_000)
+        assert not ok and why == "obstructed: person", why
+    finally:
+        w.walkers = old
+
+
 def test_world_is_deterministic(world_dicts):
     make, _ = world_dicts
     a = SimWorld(parse_scenario(make(size_m=40.0, seed=5)))

@@ -279,10 +279,12 @@ class ConstantMotion(Trajectory):
 
 
 def publish_descent(bus, traj, world, K, label: int, corrupt_at: int | None = None, t0: float = 0.3,
-                    t1: float = 7.0) -> None:
+                    t1: float = 7.0, label_below: tuple[float, int] | None = None) -> None:
     """Publish a descent on a real bus in real time: IMU batches, 900-column sweeps and a constant
     `label` mask (320x240, intrinsics K) every 0.1 s of [t0, t1). At sweep `corrupt_at`, bad input
-    mid-flight: 500 NaN points and an empty sweep before it."""
+    mid-flight: 500 NaN points and an empty sweep before it. `label_below` (height m, label): the
+    masks taken below that height (world z, ground at 0) say that label instead, as a segmentation
+    model does out of its training range."""
     import time
 
     from shared_schema import messages as m
@@ -300,7 +302,10 @@ def publish_descent(bus, traj, world, K, label: int, corrupt_at: int | None = No
         j = int(np.searchsorted(st, end_ns, side="right"))
         pub_imu.put(m.ImuBatch("imu", st[sent:j], gy[sent:j], ac[sent:j]))
         sent = j
-        pub_mask.put(m.LabelMask.from_labels(mask, stamp_ns=end_ns, seq=k, info=info, class_digest="x", model="const"))
+        img = mask
+        if label_below is not None and traj.pose(np.array(ts + 0.1))[1][2] < label_below[0]:
+            img = np.full_like(mask, label_below[1])
+        pub_mask.put(m.LabelMask.from_labels(img, stamp_ns=end_ns, seq=k, info=info, class_digest="x", model="const"))
         xyz = sw.xyz
         if k == corrupt_at:
             xyz = xyz.copy()
