@@ -31,6 +31,7 @@ VISION_PREVIEW = Topic("vision/preview", m.Preview)
 MAPPING_ODOMETRY = Topic("mapping/odometry", m.Odometry)
 MAPPING_MAP = Topic("mapping/map", m.MapSnapshot)
 MAPPING_SITES = Topic("mapping/landing_sites", m.LandingSites)
+MAPPING_HAZARDS = Topic("mapping/hazards", m.Hazard)
 FLIGHT_STATE = Topic("flight/state", m.FlightState)
 FLIGHT_TELEMETRY = Topic("flight/telemetry", m.Telemetry)
 FLIGHT_TRACK_REQUEST = Topic("flight/track_request", m.TrackRequest)
@@ -40,7 +41,7 @@ SIM_WALKER = Topic("sim/walker", m.SimWalker)  # to the simulator: send a person
 
 TOPICS: tuple[Topic, ...] = (
     CAMERA_IMAGE, LIDAR_POINTS, IMU, VISION_MASK, VISION_CANDIDATES, VISION_TRACK, VISION_PREVIEW,
-    MAPPING_ODOMETRY, MAPPING_MAP, MAPPING_SITES, FLIGHT_STATE, FLIGHT_TELEMETRY,
+    MAPPING_ODOMETRY, MAPPING_MAP, MAPPING_SITES, MAPPING_HAZARDS, FLIGHT_STATE, FLIGHT_TELEMETRY,
     FLIGHT_TRACK_REQUEST, SIM_TRUTH, SIM_TOUCHDOWN, SIM_WALKER,
 )
 

@@ -312,6 +312,24 @@ class LandingSites(Message):
     target_reason: str | None = None  # the test the target itself failed; None when it passes
 
 
+@message("hazard")
+class Hazard(Message):
+    """Something new standing on the site flight is landing on (its FlightState target), seen in
+    one LiDAR sweep: the mission aborts when it is within its clear radius of the site."""
+
+    stamp_ns: int  # the sweep's
+    kind: Annotated[str, OneOf("person", "vehicle", "obstacle")]
+    position_m: Annotated[np.ndarray, Arr(F8, (3,))]  # map frame
+    radius_m: float
+    n_points: int
+    site_m: Annotated[np.ndarray, Arr(F8, (3,))]  # the target it was found on
+
+    def validate(self) -> None:
+        _now_ok(self.stamp_ns)
+        if not (np.isfinite(self.radius_m) and self.radius_m >= 0 and self.n_points >= 0):
+            raise SchemaError(f"hazard: radius {self.radius_m}, n_points {self.n_points} out of range")
+
+
 # ---- flight ---------------------------------------------------------------------------------
 
 

@@ -39,6 +39,7 @@ from shared_schema.keys import (
     MAPPING_SITES,
     SIM_TOUCHDOWN,
     SIM_TRUTH,
+    SIM_WALKER,
     VISION_CANDIDATES,
     VISION_TRACK,
 )
@@ -66,6 +67,14 @@ class TrialOptions:
     vision: dict[str, Any] = field(default_factory=dict)  # overrides of the vision config tables
     mapping: dict[str, Any] = field(default_factory=dict)
     print_phases: bool = True
+    # a person walks into the site: the first time the vehicle is this high (m) above the site
+    # in FINAL, the simulator is told to send someone walking straight through the site's true
+    # position (from `intruder_lead_m` before it to `intruder_exit_m` past it, once, at
+    # `intruder_speed_mps`; then the person stands there)
+    intruder_at_height_m: float | None = None
+    intruder_lead_m: float = 4.0
+    intruder_exit_m: float = 10.0
+    intruder_speed_mps: float = 1.3
 
 
 # A mission for the simulator's worlds: search from 30 m (the camera then sees ~41 x 24 m),
@@ -105,6 +114,10 @@ class TrialResult:
     dist_to_chosen_less_gnss_drift_m: float | None
     dist_to_area_centre_m: float | None
     area_centre_world: list[float] | None
+    # the person sent into the site (intruder_at_height_m): when (s since start), along which
+    # path (world), when it came within `INTRUSION_RADIUS_M` of the site, and the first abort
+    # after it was sent (s, reason); None without an intruder
+    intrusion: dict[str, Any] | None
     any_safe_site_exists: bool
     aborts: int
     duration_s: float
@@ -159,6 +172,44 @@ class _Watch:
                 if abs(ts[j] - st) <= 100_000_000:
                     d.append(tp[j] - p)
         return np.median(np.asarray(d), axis=0) if d else None
+
+
+INTRUSION_RADIUS_M = 2.0  # the intruder "entered the site" within this of its centre (the mission's clear radius)
+
+
+class _Intruder:
+    """Sends one person walking through the site being landed on (TrialOptions.intruder_*)."""
+
+    def __init__(self, opts: TrialOptions, publisher) -> None:
+        self.opts, self.pub = opts, publisher
+        self.sent: dict[str, Any] | None = None
+
+    def poll(self, w: _Watch, t_now: float, ground_z: float) -> None:
+        if self.sent is not None or not w.states or not w.truth or not w.odometry:
+            return
+        st = w.states[-1][1]
+        if st.phase != "FINAL" or st.target_m is None:
+            return
+        last = w.odometry[-1][0]
+        off = w.lio_to_world_offset(last - 3_000_000_000, last)
+        if off is None:
+            return
+        site = np.asarray(st.target_m, float) + off  # where the site truly is
+        veh = w.truth[-1]
+        if np.hypot(*(veh[:2] - site[:2])) > 3.0 or veh[2] - ground_z > self.opts.intruder_at_height_m:
+            return
+        # walk across the site at right angles to the line from the start to the site
+        u = site[:2] / max(np.linalg.norm(site[:2]), 1e-6)
+        d = np.array([-u[1], u[0]])
+        lead = self.opts.intruder_lead_m
+        path = np.stack([site[:2] - lead * d, site[:2] + self.opts.intruder_exit_m * d])
+        self.pub.put(msg.SimWalker(time.time_ns(), path, self.opts.intruder_speed_mps).encode())
+        # the walker enters the site's clear radius (less its own half-width) this long after
+        t_enter = t_now + max(0.0, lead - INTRUSION_RADIUS_M) / self.opts.intruder_speed_mps
+        self.sent = {"sent_s": round(t_now, 2), "path_world": path.round(2).tolist(),
+                     "height_m": round(float(veh[2] - ground_z), 2), "enters_site_s": round(t_enter, 2)}
+        log.info("intruder sent across the site at %s (vehicle %.1f m above it); enters in %.1f s",
+                 site[:2].round(2).tolist(), veh[2] - ground_z, t_enter - t_now)
 
 
 def _save_trace(path: Path, w: _Watch) -> None:
@@ -278,6 +329,10 @@ def run_trial(out: str | Path, opts: TrialOptions) -> TrialResult:
             _sub(router, keys.health("*"), msg.Health, lambda m: health.__setitem__(m.service, m)),
         ]
         watcher = LivelinessWatcher(router, keys)
+        intruder = None
+        if opts.intruder_at_height_m is not None:
+            intruder = _Intruder(opts, router.declare_publisher(keys.topic(SIM_WALKER)))
+            scn, world = _world(opts)
         env = dict(os.environ)
         for name in SERVICES:
             if name == "sim":
@@ -297,6 +352,8 @@ def run_trial(out: str | Path, opts: TrialOptions) -> TrialResult:
                     log.info("[%6.1f s] phase %-9s %s", t, s.phase, s.reason)
                 printed += 1
             final_phase = w.states[-1][1].phase if w.states else None
+            if intruder is not None and w.truth:
+                intruder.poll(w, time.monotonic() - t0, float(world.height_at(*w.truth[-1][:2])))
             dead = [n for n, p in procs.items() if p.poll() is not None]
             if dead:
                 outcome = "failed"
@@ -329,7 +386,8 @@ def run_trial(out: str | Path, opts: TrialOptions) -> TrialResult:
         for f in logs:
             f.close()
         router.close()
-    res = _result(out, opts, w, outcome, final_phase, duration, health)
+    res = _result(out, opts, w, outcome, final_phase, duration, health,
+                  None if intruder is None else intruder.sent)
     (out / "result.json").write_text(json.dumps(asdict(res), indent=2))
     _save_trace(out / "trace.npz", w)
     try:
@@ -348,7 +406,7 @@ def _world(opts: TrialOptions):
 
 
 def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase, duration: float,
-            health: dict[str, msg.Health]) -> TrialResult:
+            health: dict[str, msg.Health], intrusion: dict[str, Any] | None = None) -> TrialResult:
     scn, world = _world(opts)
     safemap = world.safe_map(0.5, search_only=False)
     phases = []
@@ -394,6 +452,10 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
             less_drift = float(np.hypot(*(td_xy[:2] + drift - chosen_w[:2])))
     centre = _area_centre(safemap, float(td_xy[0]), float(td_xy[1])) if td is not None else None
     drops = {k: dict(h.drops) for k, h in health.items()}
+    if intrusion is not None:
+        after = [(t, r) for t, p, r in phases if p == "ABORTED" and t >= intrusion["sent_s"]]
+        intrusion = {**intrusion, "abort_s": after[0][0] if after else None, "abort_reason": after[0][1] if after else None,
+                     "abort_after_entry_s": round(after[0][0] - intrusion["enters_site_s"], 2) if after else None}
     return TrialResult(
         scenario=opts.scenario, seed=opts.seed, outcome=outcome, final_phase=final_phase, phases=phases,
         phase_durations_s={k: round(v, 2) for k, v in durations.items()},
@@ -410,7 +472,7 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
         lio_offset_at_touchdown_m=None if off_td is None else off_td.round(3).tolist(),
         gnss_drift_m=None if drift is None else drift.round(3).tolist(), dist_to_chosen_less_gnss_drift_m=less_drift,
         dist_to_area_centre_m=None if centre is None else float(np.hypot(td_xy[0] - centre[0], td_xy[1] - centre[1])),
-        area_centre_world=None if centre is None else [round(centre[0], 3), round(centre[1], 3)],
+        area_centre_world=None if centre is None else [round(centre[0], 3), round(centre[1], 3)], intrusion=intrusion,
         any_safe_site_exists=bool(safemap.safe.any()), aborts=aborts, duration_s=round(duration, 1), drops=drops,
         rates_hz={k: {t: round(v, 2) for t, v in h.rates_hz.items()} for k, h in health.items()}, out_dir=str(out))
 

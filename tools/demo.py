@@ -29,6 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=420.0)
     p.add_argument("--wind", type=float, nargs=3, default=(0.0, 0.0, 0.0))
     p.add_argument("--gust", type=float, default=0.0)
+    p.add_argument("--intruder", type=float, default=None, metavar="H",
+                   help="send a person walking through the site when the vehicle is H m above it in FINAL")
     args = p.parse_args(argv)
     setup_logging("INFO", "demo")
     missing = [m for m in (SegmentationConfig().model, TrackerSettings().template_model, TrackerSettings().search_model)
@@ -39,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     from tools.closed_loop import TrialOptions, run_trial
 
     opts = TrialOptions(scenario=args.scenario, seed=args.seed, timeout_s=args.timeout, wind_mps=tuple(args.wind),
-                        gust_std_mps=args.gust)
+                        gust_std_mps=args.gust, intruder_at_height_m=args.intruder)
     log.info("closed loop on scenario %s (seed %s); output in %s", args.scenario, args.seed, args.out)
     res = run_trial(args.out, opts)
     log.info("RESULT: %s", res.summary())

@@ -3,11 +3,12 @@
     python -m tools.eval_landing --trials 30 [--out out/eval_landing] [--json results.json]
 
 Trials cycle through a suite: randomized worlds by seed, the adversarial scenarios (pad beside
-trees, flat water beside paved ground, sloped paved ramp, rough paved, no safe site at all), and
-wind gusts; each trial is a full run of the real processes (tools/closed_loop.py). Reports the
+trees, flat water beside paved ground, sloped paved ramp, rough paved, no safe site at all, a
+person walking into the site during FINAL), and wind gusts; each trial is a full run of the real processes (tools/closed_loop.py). Reports the
 mean and variance of the touchdown distance to the chosen site (Table 2), the success rate
 (touched down), the safety rate (every touchdown on truly safe ground), correct "no site"
-answers where nothing is safe, and the time per phase.
+answers where nothing is safe, whether and how fast the mission aborted when a person walked
+into its site, and the time per phase.
 """
 
 from __future__ import annotations
@@ -23,11 +24,14 @@ import numpy as np
 
 from services.runtime import setup_logging
 
-from .closed_loop import TrialOptions, run_trial
+from .closed_loop import INTRUSION_RADIUS_M, TrialOptions, run_trial
 
 log = logging.getLogger("eval_landing")
 
-ADVERSARIAL = ["pad_beside_trees", "water_near_paved", "sloped_ramp", "rough_paved", "no_safe_site"]
+# "intruder": the default world, with a person sent walking through the site when the vehicle
+# is 4 m above it in FINAL (TrialOptions.intruder_at_height_m)
+ADVERSARIAL = ["pad_beside_trees", "water_near_paved", "sloped_ramp", "rough_paved", "no_safe_site", "intruder"]
+INTRUDER_HEIGHT_M = 4.0
 
 
 def suite(n: int, seed0: int = 100) -> list[TrialOptions]:
@@ -39,8 +43,12 @@ def suite(n: int, seed0: int = 100) -> list[TrialOptions]:
         if kind == 0:
             out.append(TrialOptions(scenario="random", seed=seed0 + i, print_phases=False))
         elif kind == 1:
-            out.append(TrialOptions(scenario=ADVERSARIAL[(i // 3) % len(ADVERSARIAL)], seed=seed0 + i,
-                                    print_phases=False))
+            name = ADVERSARIAL[(i // 3) % len(ADVERSARIAL)]
+            if name == "intruder":
+                out.append(TrialOptions(scenario="default", seed=seed0 + i, intruder_at_height_m=INTRUDER_HEIGHT_M,
+                                        print_phases=False))
+            else:
+                out.append(TrialOptions(scenario=name, seed=seed0 + i, print_phases=False))
         else:
             out.append(TrialOptions(scenario="default", seed=seed0 + i, wind_mps=(2.0, -1.0, 0.0),
                                     gust_std_mps=1.0, print_phases=False))
@@ -67,6 +75,14 @@ def report(results: list[dict]) -> str:
                      f"the walk: mean {walk.mean():.3f} m, max {walk.max():.3f} m")
     if dc.size:
         lines.append(f"touchdown to the safe area's centre: mean {dc.mean():.2f} m, max {dc.max():.2f} m")
+    intr = [r for r in results if r.get("intrusion")]
+    if intr:
+        ab = [r["intrusion"] for r in intr if r["intrusion"].get("abort_s") is not None]
+        lag = [i["abort_after_entry_s"] for i in ab]
+        lines.append(f"a person walked into the site in FINAL: {len(intr)} trials, aborted in {len(ab)}"
+                     + (f" ({', '.join(i['abort_reason'] for i in ab)}); abort after the person entered "
+                        f"{INTRUSION_RADIUS_M:.0f} m of the site: mean {np.mean(lag):+.1f} s, max {np.max(lag):+.1f} s"
+                        if ab else ""))
     phases: dict[str, list[float]] = {}
     for r in results:
         for p, t in r["phase_durations_s"].items():
@@ -78,7 +94,7 @@ def report(results: list[dict]) -> str:
     for i, r in enumerate(results):
         def f(v, fmt):
             return "-" if v is None else format(v, fmt)
-        lines.append(f"| {i} | {r['scenario']} | {r['seed']} | {r['outcome']} | {f(r['touchdown_safe'], '')} | "
+        lines.append(f"| {i} | {r['scenario']}{' + person' if r.get('intrusion') else ''} | {r['seed']} | {r['outcome']} | {f(r['touchdown_safe'], '')} | "
                      f"{f(r['dist_to_chosen_m'], '.3f')} | {f(r.get('dist_to_chosen_less_gnss_drift_m'), '.3f')} | "
                      f"{f(r['dist_to_area_centre_m'], '.2f')} | {r['aborts']} | "
                      f"{r['duration_s']:.0f} |")

@@ -29,6 +29,7 @@ from shared_schema.keys import (
     FLIGHT_STATE,
     FLIGHT_TELEMETRY,
     FLIGHT_TRACK_REQUEST,
+    MAPPING_HAZARDS,
     MAPPING_ODOMETRY,
     MAPPING_SITES,
     VISION_CANDIDATES,
@@ -101,6 +102,7 @@ class FlightService(Service):
         bus.subscribe(VISION_CANDIDATES, lambda m: self.events.put(("candidates", m)))
         bus.subscribe(VISION_TRACK, lambda m: self.events.put(("track", m)))
         bus.subscribe(MAPPING_SITES, lambda m: self.events.put(("sites", m)))
+        bus.subscribe(MAPPING_HAZARDS, lambda m: self.events.put(("hazard", m)))
         bus.subscribe(MAPPING_ODOMETRY, lambda m: self.events.put(("odometry", m)))
         bus.subscribe_raw(self.keys.gcs_command("**"), msg.OperatorCommand, lambda m: self.events.put(("operator", m)),
                           name="gcs/command")
@@ -211,6 +213,8 @@ class FlightService(Service):
             return mi.LandingSites(now, [site(s) for s in m.sites], dict(m.rejected), m.no_site_reason, m.n_map_points,
                                    target_query=None if m.target_query_m is None else np.asarray(m.target_query_m, float),
                                    target=None if m.target is None else site(m.target), target_reason=m.target_reason)
+        if kind == "hazard":
+            return mi.Hazard(now, m.kind, np.asarray(m.position_m, float), float(m.radius_m))
         if kind == "operator":
             log.info("operator %s: %s (request %d)", m.operator, m.command, m.request_id)
             return mi.OperatorCommand(now, m.command)

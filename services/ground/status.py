@@ -72,6 +72,10 @@ def render(view: VehicleView) -> str:
         lines.append(f"best site: none ({sites.no_site_reason or 'no site found'})")
     else:
         lines.append("best site: - (no mapping/landing_sites received)")
+    hz = view.latest("hazard")
+    if hz is not None:
+        lines.append(f"last hazard: {hz.msg.kind} at {_vec(hz.msg.position_m)} m on the site {_vec(hz.msg.site_m)} m "
+                     f"({hz.msg.n_points} points, {time.monotonic() - hz.t_mono:.0f} s ago)")
     tel = view.msg("telemetry")
     if tel is not None:
         batt = f", battery {tel.battery_remaining * 100:.0f} %" if tel.battery_remaining is not None else ""

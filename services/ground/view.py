@@ -35,6 +35,7 @@ TOPICS: dict[str, K.Topic] = {
     "odometry": K.MAPPING_ODOMETRY,
     "map": K.MAPPING_MAP,
     "sites": K.MAPPING_SITES,
+    "hazard": K.MAPPING_HAZARDS,
     "preview": K.VISION_PREVIEW,
     "track": K.VISION_TRACK,
     "candidates": K.VISION_CANDIDATES,
@@ -259,7 +260,7 @@ class VehicleView:
         """Everything small the dashboard shows, as JSON values (no map points, no JPEG)."""
         now = time.monotonic()
         out: dict[str, Any] = {"vehicle": self.keys.vehicle_id, "version": self.version}
-        for name in ("state", "telemetry", "odometry", "track", "candidates", "sites"):
+        for name in ("state", "telemetry", "odometry", "track", "candidates", "sites", "hazard"):
             r = self.latest(name)
             out[name] = None if r is None else {**jsonable(r.msg), "age_s": round(now - r.t_mono, 2), "seq": r.seq}
         best = best_site(self.msg("sites"))

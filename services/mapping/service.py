@@ -8,7 +8,9 @@ Per sweep:
 and, on a worker thread so a search never stalls odometry:
 4. at `sites.rate_hz`, search the semantic map for landing sites -> `mapping/landing_sites`,
    re-testing the site flight is landing on (the `flight/state` target) whatever its rank;
-5. at `snapshot.rate_hz`, publish a downsampled semantic map -> `mapping/map`.
+5. at `snapshot.rate_hz`, publish a downsampled semantic map -> `mapping/map`;
+and every sweep while flight is landing on a site, watch the site for something new standing
+on it (hazards.py) -> `mapping/hazards`, which the mission aborts on at once.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from shared_schema.keys import (
     FLIGHT_TELEMETRY,
     IMU,
     LIDAR_POINTS,
+    MAPPING_HAZARDS,
     MAPPING_MAP,
     MAPPING_ODOMETRY,
     MAPPING_SITES,
@@ -38,6 +41,7 @@ from shared_schema.keys import (
 )
 
 from .fusion import SemanticVoxelMap, label_points
+from .hazards import HazardConfig, SiteWatch
 from .lio.pipeline import LioConfig, LioPipeline
 from .lio.registration import RegistrationConfig
 from .sites import SiteSearchConfig, SiteSearchResult, search_sites
@@ -112,6 +116,23 @@ class SitesSettings(StrictModel):
         return self
 
 
+class HazardSettings(StrictModel):
+    """The per-sweep watch over the site being landed on (hazards.py)."""
+
+    enabled: bool = True
+    radius_m: float = Field(2.0, gt=0)  # keep at the mission's site_clear_radius_m
+    min_height_m: float = Field(0.5, gt=0)
+    min_points: int = Field(5, ge=1)
+    self_radius_m: float = Field(0.6, ge=0)
+    # the watch (and its record of what stood there already) is kept while the target moves less
+    # than this (the re-test's refinements); a target farther off is a new site and a new watch
+    rewatch_distance_m: float = Field(1.5, gt=0)
+
+    def core(self) -> HazardConfig:
+        return HazardConfig(radius_m=self.radius_m, min_height_m=self.min_height_m, min_points=self.min_points,
+                            self_radius_m=self.self_radius_m)
+
+
 class SnapshotSettings(StrictModel):
     rate_hz: float = Field(1.0, gt=0, le=5)
     max_points: int = Field(30_000, ge=100)
@@ -123,6 +144,7 @@ class MappingConfig(ServiceConfig):
     fusion: FusionSettings = Field(default_factory=FusionSettings)
     sites: SitesSettings = Field(default_factory=SitesSettings)
     snapshot: SnapshotSettings = Field(default_factory=SnapshotSettings)
+    hazards: HazardSettings = Field(default_factory=HazardSettings)
 
 
 class PoseHistory:
@@ -207,6 +229,8 @@ class MappingService(Service):
         self.pub_odo = bus.publisher(MAPPING_ODOMETRY)
         self.pub_sites = bus.publisher(MAPPING_SITES)
         self.pub_map = bus.publisher(MAPPING_MAP)
+        self.pub_hazard = bus.publisher(MAPPING_HAZARDS)
+        self._watch: SiteWatch | None = None
         self._lio_counts: dict[str, int] = {}
         self._last_odo: msg.Odometry | None = None
         self._map_stamp_ns = 0
@@ -250,6 +274,7 @@ class MappingService(Service):
     def reset_map(self) -> None:
         self.lio.reset(keep_state=True)
         self.semantic = SemanticVoxelMap(self.config.fusion.voxel_size_m, max_voxels=self.config.fusion.max_voxels)
+        self._watch = None
         self._map_gen += 1
         self.stats.count("map_resets")
 
@@ -319,6 +344,7 @@ class MappingService(Service):
             # the LIO map started over in the prior's frame: the site map of the old frame would
             # put sites where they are not; drop it and say so at once
             self.semantic = SemanticVoxelMap(self.config.fusion.voxel_size_m, max_voxels=self.config.fusion.max_voxels)
+            self._watch = None
             self.stats.count("site_map_dropped_lio_rebuilt")
             self._map_gen += 1
             log.warning("LIO map rebuilt after refused registrations: site map dropped")
@@ -328,9 +354,30 @@ class MappingService(Service):
         if res.rejected and not res.map_rebuilt:  # not map-registered: its points would smear the site map
             self.stats.count("sweeps_not_fused_rejected")
             return
-        self._fuse(res.points_map, res.T_map_body, int(res.stamp_ns))
+        labels = self._fuse(res.points_map, res.T_map_body, int(res.stamp_ns))
+        self._watch_site(res.points_map, labels, res.T_map_body[:3, 3], int(res.stamp_ns))
 
-    def _fuse(self, points_map: np.ndarray, T_map_body: np.ndarray, stamp_ns: int) -> None:
+    def _watch_site(self, points_map: np.ndarray, labels: np.ndarray, vehicle_xyz: np.ndarray, stamp_ns: int) -> None:
+        h = self.config.hazards
+        target = self._target() if h.enabled else None
+        if target is None:
+            self._watch = None
+            return
+        site = target[0]
+        if self._watch is None or np.linalg.norm(self._watch.site[:2] - site[:2]) > h.rewatch_distance_m:
+            pts = self.semantic.points()
+            near = np.hypot(pts[:, 0] - site[0], pts[:, 1] - site[1]) <= h.radius_m + 0.5
+            self._watch = SiteWatch(site, pts[near], h.core())
+            log.info("watching the site at %s for intrusions", np.round(site, 2).tolist())
+        hit = self._watch.check(points_map, labels, vehicle_xyz)
+        if hit is None:
+            return
+        self.stats.count("hazards_published")
+        log.warning("%s on the site: %d points, %.2f m from its centre", hit.kind, hit.n_points, hit.distance_m)
+        self.pub_hazard.put(msg.Hazard(stamp_ns=stamp_ns, kind=hit.kind, position_m=hit.position_m,
+                                       radius_m=hit.radius_m, n_points=hit.n_points, site_m=self._watch.site.copy()))
+
+    def _fuse(self, points_map: np.ndarray, T_map_body: np.ndarray, stamp_ns: int) -> np.ndarray:
         f = self.config.fusion
         labels = np.full(points_map.shape[0], -1, np.int16)
         mask = min(self.masks, key=lambda m: abs(m.stamp_ns - stamp_ns), default=None)
@@ -357,6 +404,7 @@ class MappingService(Service):
             self.stats.count("sweeps_unlabelled")
         self.semantic.integrate(points_map[near], labels[near], centre_xyz=T_map_body[:3, 3])
         self._map_stamp_ns = stamp_ns
+        return labels
 
     def _periodic(self) -> None:
         now = time.monotonic()

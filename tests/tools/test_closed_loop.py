@@ -45,3 +45,19 @@ def test_short_closed_loop_lands_on_safe_ground(tmp_path):
     assert abs(res.touchdown_vertical_speed_mps) <= 1.0, f"hard touchdown: {detail}"
     assert res.touchdown_tilt_deg <= 10.0, f"tilted touchdown: {detail}"
     assert (tmp_path / "trial" / "result.json").exists() and (tmp_path / "trial" / "topdown.png").exists()
+
+
+@pytest.mark.timeout(480)
+def test_a_person_walking_into_the_site_in_final_makes_it_abort_and_land_elsewhere(tmp_path):
+    # When the vehicle is 4 m above the site, the simulator sends a person walking straight
+    # through it (4 m before it to 10 m past, 1.3 m/s). The mapping service's per-sweep watch
+    # must see them and the mission abort before they reach the centre (1.5 s after entering
+    # the 2 m clear radius), then land on safe ground with nobody under the vehicle.
+    res = run_trial(tmp_path / "trial", TrialOptions(scenario="ci_pad", timeout_s=360, mission=CI_MISSION,
+                                                      print_phases=False, intruder_at_height_m=4.0))
+    detail = f"{res.summary()}; phases {res.phases}; intrusion {res.intrusion}; logs in {res.out_dir}"
+    assert res.intrusion is not None, f"the vehicle never came 4 m above its site: {detail}"
+    assert res.intrusion["abort_s"] is not None, f"no abort after the person was sent: {detail}"
+    assert "entered the site" in res.intrusion["abort_reason"], detail
+    assert res.intrusion["abort_after_entry_s"] <= 1.5, f"aborted after the person reached the centre: {detail}"
+    assert res.outcome == "landed" and res.touchdown_safe is True, detail

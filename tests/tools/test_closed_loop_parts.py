@@ -42,6 +42,7 @@ def test_suite_mixes_random_adversarial_and_wind():
     assert names.count("random") == 10 and "no_safe_site" in names and "sloped_ramp" in names
     assert len({(o.scenario, o.seed) for o in s}) == 30
     assert any(o.gust_std_mps > 0 for o in s)
+    assert sum(o.intruder_at_height_m is not None for o in s) >= 1, "no trial sends a person into the site"
 
 
 def test_report_computes_table2_figures():
@@ -54,3 +55,12 @@ def test_report_computes_table2_figures():
     assert "mean 0.020 m, variance 0.0001" in text, text
     assert "on safe ground: 2 of 2" in text and "not landed: 1" in text
     assert "own error): mean 0.010 m" in text and "walk: mean 0.200 m, max 0.300 m" in text, text
+    # a person sent into the site: aborted, and how long after they entered its clear radius
+    intr = dict(base, outcome="landed", touchdown_safe=True, dist_to_chosen_m=0.02, scenario="default",
+                intrusion={"sent_s": 50.0, "enters_site_s": 51.5, "abort_s": 52.0, "abort_after_entry_s": 0.5,
+                           "abort_reason": "person entered the site (1.8 m from its centre)"})
+    missed = dict(intr, intrusion={"sent_s": 50.0, "enters_site_s": 51.5, "abort_s": None, "abort_after_entry_s": None,
+                                   "abort_reason": None})
+    text = report(rs + [intr, missed])
+    assert "walked into the site in FINAL: 2 trials, aborted in 1" in text and "mean +0.5 s" in text, text
+    assert "| default + person |" in text, text

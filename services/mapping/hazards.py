@@ -1,0 +1,107 @@
+"""Watch the site being landed on for something new standing on it, sweep by sweep.
+
+The site search re-tests the target at its own rate (2 Hz) against the accumulated map and the
+mission aborts after a few failed re-tests: about 3 s from a person walking in to the abort in
+the closed loop. This is the fast path: every registered sweep, LiDAR points that stand more
+than `min_height_m` above the site within `radius_m` of it, in ground cells that held nothing
+that tall when the watch began (what the map held then is static: a bush beside the site that
+the site search accepted is not a hazard), are an intrusion. The mapping service publishes it on
+`mapping/hazards` and the mission aborts at once.
+
+Pure numpy: arrays in, arrays out; no I/O, no clocks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared_schema.classes import PERSON, VEHICLE
+
+
+@dataclass(frozen=True)
+class HazardConfig:
+    radius_m: float = 2.0  # watched disc around the site (the mission's site_clear_radius_m)
+    min_height_m: float = 0.5  # above the site's height: lower is ground, grass, LIO z wander
+    min_points: int = 5  # in one sweep; fewer is noise
+    cell_m: float = 0.25  # ground cells of the static record
+    self_radius_m: float = 0.6  # returns this near the vehicle are its own gear or propellers
+
+    def __post_init__(self) -> None:
+        if not (self.radius_m > 0 and self.min_height_m > 0 and self.cell_m > 0 and self.self_radius_m >= 0):
+            raise ValueError(f"HazardConfig: radius, height and cell must be > 0, self radius >= 0: {self}")
+        if self.min_points < 1:
+            raise ValueError(f"HazardConfig.min_points must be >= 1, got {self.min_points}")
+
+
+@dataclass(frozen=True)
+class Intrusion:
+    kind: str  # "person" | "vehicle" | "obstacle" (from the points' labels, when the camera saw them)
+    position_m: np.ndarray  # (3,) map frame: the points' centroid in x, y; the site's height
+    radius_m: float  # the farthest point from that centroid, in x, y
+    n_points: int
+    distance_m: float  # from the site's centre to the nearest point, x, y
+
+
+class SiteWatch:
+    """The watch over one site: the static record is taken from the map when it is made."""
+
+    def __init__(self, site_xyz: np.ndarray, map_points: np.ndarray, config: HazardConfig | None = None) -> None:
+        self.cfg = cfg = config or HazardConfig()
+        self.site = np.asarray(site_xyz, dtype=np.float64).reshape(3).copy()
+        if not np.all(np.isfinite(self.site)):
+            raise ValueError(f"SiteWatch: site {site_xyz!r} is not finite")
+        self.n = int(np.ceil(cfg.radius_m / cfg.cell_m)) + 1  # cells each side of the centre
+        self.static = np.zeros((2 * self.n + 1, 2 * self.n + 1), dtype=bool)
+        pts = np.asarray(map_points, dtype=np.float64).reshape(-1, 3)
+        tall = self._tall(pts)
+        ij, ok = self._cells(pts[tall])
+        self.static[ij[ok, 0], ij[ok, 1]] = True
+        # one cell of slack: a static object's edge moves by the LiDAR's noise and the pose's error
+        s = self.static.copy()
+        s[1:, :] |= self.static[:-1, :]
+        s[:-1, :] |= self.static[1:, :]
+        s[:, 1:] |= self.static[:, :-1]
+        s[:, :-1] |= self.static[:, 1:]
+        self.static = s
+
+    def _tall(self, pts: np.ndarray) -> np.ndarray:
+        fin = np.all(np.isfinite(pts), axis=1)
+        d = np.hypot(pts[:, 0] - self.site[0], pts[:, 1] - self.site[1])
+        return fin & (d <= self.cfg.radius_m) & (pts[:, 2] - self.site[2] > self.cfg.min_height_m)
+
+    def _cells(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ij = np.floor((pts[:, :2] - self.site[:2]) / self.cfg.cell_m + 0.5).astype(np.int64) + self.n
+        ok = np.all((ij >= 0) & (ij < self.static.shape[0]), axis=1)
+        return ij, ok
+
+    def check(self, points_map: np.ndarray, labels: np.ndarray | None, vehicle_xyz: np.ndarray) -> Intrusion | None:
+        """points_map: (N,3) one sweep, map frame; labels: (N,) class per point or -1, or None;
+        vehicle_xyz: (3,) the vehicle's position then. Returns the intrusion, or None."""
+        pts = np.asarray(points_map, dtype=np.float64).reshape(-1, 3)
+        veh = np.asarray(vehicle_xyz, dtype=np.float64).reshape(3)
+        cand = self._tall(pts)
+        if np.all(np.isfinite(veh)):
+            cand &= np.linalg.norm(pts - veh, axis=1) > self.cfg.self_radius_m
+        idx = np.flatnonzero(cand)
+        if idx.size < self.cfg.min_points:
+            return None
+        ij, ok = self._cells(pts[idx])
+        new = ok & ~self.static[np.clip(ij[:, 0], 0, self.static.shape[0] - 1), np.clip(ij[:, 1], 0, self.static.shape[1] - 1)]
+        idx = idx[new]
+        if idx.size < self.cfg.min_points:
+            return None
+        p = pts[idx]
+        c = p[:, :2].mean(axis=0)
+        kind = "obstacle"
+        if labels is not None:
+            lab = np.asarray(labels).reshape(-1)[idx]
+            seen = lab[lab >= 0]
+            if seen.size and (seen == PERSON).mean() >= 0.5:
+                kind = "person"
+            elif seen.size and (seen == VEHICLE).mean() >= 0.5:
+                kind = "vehicle"
+        return Intrusion(kind=kind, position_m=np.array([c[0], c[1], self.site[2]]),
+                         radius_m=float(np.hypot(*(p[:, :2] - c).T).max()), n_points=int(idx.size),
+                         distance_m=float(np.hypot(p[:, 0] - self.site[0], p[:, 1] - self.site[1]).min()))
