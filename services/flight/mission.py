@@ -124,6 +124,11 @@ class MissionConfig:
     # select
     require_approval: bool = False
     min_site_score: float = 0.0
+    # sites scoring at least this fraction of the best are equals, and the nearest of them is
+    # chosen: on a flat pad many sites reach the score's floor-limited maximum, and the list's
+    # first could be 20 m off, a FINAL of climb, transit and a 30 m descent (~45 s of autopilot
+    # drift) where one below the vehicle needs 15 s. 1.0: the best score, nearest among exact ties.
+    select_equal_score_fraction: float = 0.9
     site_exclusion_radius_m: float = 2.0
     sites_max_age_s: float = 3.0
     # final
@@ -211,6 +216,8 @@ class MissionConfig:
             raise MissionConfigError("mission.map_min_alt_m: must not be above map_alt_m")
         if not self.descent_slow_height_m < self.descent_fast_height_m:
             raise MissionConfigError("mission.descent_slow_height_m: must be below descent_fast_height_m")
+        if not 0 < self.select_equal_score_fraction <= 1:
+            raise MissionConfigError("mission.select_equal_score_fraction: must be in (0, 1]")
         if not 0 < self.descent_slow_m_s <= self.descent_fast_m_s <= self.max_down_speed_m_s:
             raise MissionConfigError(
                 "mission.descent_slow_m_s/descent_fast_m_s: need 0 < slow <= fast <= max_down_speed_m_s"
@@ -1146,7 +1153,14 @@ class Mission:
 
     def _best_site(self, sites) -> Site | None:
         ok = [s for s in sites if s.score >= self.cfg.min_site_score and not self._excluded(s)]
-        return max(ok, key=lambda s: s.score) if ok else None
+        if not ok:
+            return None
+        top = max(s.score for s in ok)
+        equal = [s for s in ok if s.score >= self.cfg.select_equal_score_fraction * top]
+        here = self._odom.position_map if self._odom is not None else None
+        if here is None or len(equal) == 1:
+            return max(equal, key=lambda s: s.score)
+        return min(equal, key=lambda s: (float(np.hypot(*(s.position[:2] - here[:2]))), -s.score))
 
     def _recheck_site(self, ev: LandingSites) -> None:
         """Is the site being landed on still valid? Mapping re-tests it by name when it was told

@@ -110,6 +110,15 @@ def _generic(draw, cls):
         return m.LabelMask.from_labels(labels, stamp_ns=kwargs["stamp_ns"], seq=kwargs["seq"], info=info,
                                        class_digest=kwargs["class_digest"], model=kwargs["model"],
                                        compress=draw(st.booleans()))
+    if cls is m.SimWalker:
+        n = draw(st.integers(2, SMALL_DIM))
+        kwargs["path_m"] = np.array(draw(st.lists(st.floats(-1e4, 1e4), min_size=2 * n, max_size=2 * n))).reshape(n, 2)
+        kwargs["speed_mps"] = draw(st.floats(0.1, 20.0))
+        kwargs["start_in_s"] = draw(st.floats(0.0, 3600.0))
+        kwargs["height_m"] = draw(st.floats(0.31, 2.5))
+    if cls is m.Hazard:
+        kwargs["radius_m"] = draw(st.floats(0.0, 100.0))
+        kwargs["n_points"] = draw(st.integers(0, 2**31))
     obj = cls(**kwargs)
     if hasattr(obj, "validate"):
         try:

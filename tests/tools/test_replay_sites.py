@@ -40,7 +40,9 @@ def _mapping(tmp_path: Path, client_settings, name: str) -> tuple[MappingService
     cpath = tmp_path / f"calib_{name}.toml"
     cpath.write_text(dump_toml(calib.model_dump(mode="json")))
     cfg = MappingConfig(vehicle_id=VEHICLE, zenoh=client_settings, calibration=str(cpath),
-                        sites={"rate_hz": 2.0, "search_radius_m": 12.0})
+                        # every site, not the top 20: over this flat ground most reach the
+                        # score's ceiling, and the replay may pick any of them first
+                        sites={"rate_hz": 2.0, "search_radius_m": 12.0, "search": {"top_k": 500}})
     svc = MappingService(cfg)
     t = threading.Thread(target=svc.run, daemon=True, name=f"mapping-{name}")
     t.start()

@@ -35,6 +35,7 @@ import dataclasses
 import enum
 import logging
 import math
+import signal
 import socket
 import struct
 import threading
@@ -1521,13 +1522,16 @@ def main(argv: list[str] | None = None) -> int:
         params=params,
     )
     server = SimVehicleServer(sim, cfg)
+    # explicit handlers: a process started from a background shell inherits SIGINT ignored, and
+    # Python then never raises KeyboardInterrupt (a test's SIGINT went unheard for 40 s)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     server.start()
     try:
         t_end = time.monotonic() + args.duration if args.duration > 0 else math.inf
-        while time.monotonic() < t_end:
-            time.sleep(0.2)
-    except KeyboardInterrupt:
-        pass
+        while time.monotonic() < t_end and not stop.wait(0.2):
+            pass
     finally:
         server.stop()
     return 0

@@ -679,6 +679,29 @@ def test_select_without_approval_goes_final_on_best_site():
     assert np.allclose(r.mission._site.position, r.site_lio() + np.array([3.0, 0.0, 0.0])), "highest score wins"
 
 
+def test_select_takes_the_nearest_of_the_sites_that_score_alike():
+    # a flat pad gives many sites at the score's ceiling: the nearest of those within
+    # select_equal_score_fraction of the best is flown to, not the list's first
+    r = Scenario()
+    r.extra_sites = [M.Site(r.site_lio() + np.array([25.0, 0.0, 0.0]), 100.0, 1.0),
+                     M.Site(r.site_lio() + np.array([1.0, 0.0, 0.0]), 95.0, 1.0),
+                     M.Site(r.site_lio() + np.array([0.5, 0.0, 0.0]), 40.0, 1.0)]
+    r.to_phase(M.SELECT)
+    here = r.mission._odom.position_map.copy()
+    r.to_phase(M.FINAL)
+    chosen = r.mission._site.position
+    alike = [s.position for s in r.extra_sites[:2]]
+    assert any(np.allclose(chosen, p) for p in alike), "a site scoring under 0.9 of the best was chosen"
+    d = [float(np.hypot(*(p[:2] - here[:2]))) for p in alike]
+    assert np.allclose(chosen, alike[int(np.argmin(d))]), f"not the nearest of the alike sites ({d})"
+    r2 = Scenario(M.MissionConfig(**FAST, select_equal_score_fraction=1.0))
+    r2.extra_sites = list(r.extra_sites)
+    r2.to_phase(M.FINAL)
+    assert np.allclose(r2.mission._site.position, r.extra_sites[0].position), "1.0: the best score wins"
+    with pytest.raises(M.MissionConfigError, match="select_equal_score_fraction"):
+        M.MissionConfig(select_equal_score_fraction=0.0)
+
+
 def test_approval_gating():
     r = Scenario(M.MissionConfig(**FAST, require_approval=True))
     r.extra_sites = [M.Site(r.site_lio() + np.array([3.0, 0.0, 0.0]), 5.0, 1.0)]

@@ -784,3 +784,29 @@ def test_a_stalled_tick_catches_up_or_skips_and_says_where_physics_time_sits():
             assert server.stats["lag_skips"] == (1 if skipped else 0)
         finally:
             server.stop()
+
+
+def test_standalone_vehicle_stops_on_sigint_even_when_started_with_sigint_ignored(subprocess_env):
+    # A background shell starts its children with SIGINT ignored; the vehicle must still stop on
+    # the SIGINT a test or systemd (KillSignal=SIGINT) sends, not hang until killed.
+    import signal
+
+    def ignore_sigint():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    port = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    port.bind(("127.0.0.1", 0))
+    target = port.getsockname()[1]
+    try:
+        p = subprocess.Popen([sys.executable, "-m", "tools.sim.mavlink_vehicle", "--target-port", str(target)],
+                             env=subprocess_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             preexec_fn=ignore_sigint)
+        port.settimeout(20)
+        port.recvfrom(4096)  # it is up and streaming
+        p.send_signal(signal.SIGINT)
+        out, _ = p.communicate(timeout=10)
+        assert p.returncode == 0, out[-2000:]
+    finally:
+        port.close()
+        if p.poll() is None:
+            p.kill()
