@@ -3,7 +3,7 @@
 A mapping service is fed a synthetic descent over clutter (IMU, sweeps, masks) while `tools.record`
 records the bus; the same recording is then replayed (`tools.record.replay`, real time) into a
 fresh mapping service. Both choose their best site from what they were given, so the replayed
-choice must land on the same spot: same class, within 0.5 m (the search's candidate spacing),
+choice must land on the same spot: same class, up to a tie, within the search's site separation,
 and both clear of every box of the world.
 """
 
@@ -21,6 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "services" / "mappi
 import lio_synth as synth  # noqa: E402
 
 from services.mapping.service import MappingConfig, MappingService  # noqa: E402
+from services.mapping.sites import SiteSearchConfig  # noqa: E402
 from services.runtime import Bus, Fifo, open_session  # noqa: E402
 from services.runtime.calibration import Calibration  # noqa: E402
 from services.runtime.config import dump_toml  # noqa: E402
@@ -92,9 +93,12 @@ def test_replayed_flight_chooses_the_same_site(tmp_path, client_settings):
     assert stats.messages == rec.stats.messages
     assert again.class_id == live.class_id == PAVED
     # the same choice up to a tie: the live best, or a live site scored within 10% of it (two
-    # mirror-image spots 4.5 m apart once swapped first place between live and replay)
+    # mirror-image spots 4.5 m apart once swapped first place between live and replay). Over
+    # this flat ground dozens tie at the score's ceiling; the live list keeps one per
+    # `separation_m` (greedy suppression), so an equally good spot of the live map lies within
+    # that of a listed one (a fixed 0.5 m failed fresh-clone CI at 0.62 m)
     tied = [x for x in live_sites if x.score >= 0.9 * live.score]
     d = min(float(np.linalg.norm(np.asarray(again.position_m[:2]) - np.asarray(x.position_m[:2]))) for x in tied)
-    assert d <= 0.5, (f"replayed best site {again.position_m} is {d:.2f} m from the live best {live.position_m} "
+    assert d <= SiteSearchConfig().separation_m + 1e-6, (f"replayed best site {again.position_m} is {d:.2f} m from the live best {live.position_m} "
                       f"and from every live site tied with it ({len(tied)})")
     assert abs(again.position_m[2] - live.position_m[2]) <= 0.1
