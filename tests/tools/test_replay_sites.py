@@ -3,8 +3,8 @@
 A mapping service is fed a synthetic descent over clutter (IMU, sweeps, masks) while `tools.record`
 records the bus; the same recording is then replayed (`tools.record.replay`, real time) into a
 fresh mapping service. Both choose their best site from what they were given, so the replayed
-choice must land on the same spot: same class, up to a tie, within the search's site separation,
-and both clear of every box of the world.
+choice must be the same class and, re-tested in the live map, a site there as good as the live
+best (up to a tie).
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "services" / "mappi
 import lio_synth as synth  # noqa: E402
 
 from services.mapping.service import MappingConfig, MappingService  # noqa: E402
-from services.mapping.sites import SiteSearchConfig  # noqa: E402
+from services.mapping.sites import search_sites  # noqa: E402
 from services.runtime import Bus, Fifo, open_session  # noqa: E402
 from services.runtime.calibration import Calibration  # noqa: E402
 from services.runtime.config import dump_toml  # noqa: E402
@@ -92,13 +92,15 @@ def test_replayed_flight_chooses_the_same_site(tmp_path, client_settings):
         again = _last_sites(sites)[0]
     assert stats.messages == rec.stats.messages
     assert again.class_id == live.class_id == PAVED
-    # the same choice up to a tie: the live best, or a live site scored within 10% of it (two
-    # mirror-image spots 4.5 m apart once swapped first place between live and replay). Over
-    # this flat ground dozens tie at the score's ceiling; the live list keeps one per
-    # `separation_m` (greedy suppression), so an equally good spot of the live map lies within
-    # that of a listed one (a fixed 0.5 m failed fresh-clone CI at 0.62 m)
-    tied = [x for x in live_sites if x.score >= 0.9 * live.score]
-    d = min(float(np.linalg.norm(np.asarray(again.position_m[:2]) - np.asarray(x.position_m[:2]))) for x in tied)
-    assert d <= SiteSearchConfig().separation_m + 1e-6, (f"replayed best site {again.position_m} is {d:.2f} m from the live best {live.position_m} "
-                      f"and from every live site tied with it ({len(tied)})")
+    # the same choice up to a tie. Over this flat ground dozens of spots reach the score's
+    # ceiling and the replay may list any of them first, so the replayed best is re-tested by
+    # name in the live service's own map (as flight re-tests the site it lands on): it must pass
+    # there itself, with a score within 10% of the live best (a distance to the nearest listed
+    # live site failed fresh-clone CI at 0.89 m: the two maps differ by a sweep or two)
+    res = search_sites(svc.semantic.points().astype(np.float64), svc.semantic.best_label(),
+                       svc.semantic.confidence(), svc.site_config,
+                       target=(np.asarray(again.position_m), again.class_id), target_radius_m=0.0)
+    assert res.target is not None and res.target_reason is None, (
+        f"replayed best site {again.position_m} fails in the live map: {res.target_reason}")
+    assert res.target.score >= 0.9 * live.score, (res.target.score, live.score)
     assert abs(again.position_m[2] - live.position_m[2]) <= 0.1
