@@ -158,6 +158,10 @@ class MissionConfig:
     # validity is mapping's hard tests, re-run on the site in every search
     site_miss_limit: int = 2  # consecutive landing_sites without the site -> abort
     site_clear_radius_m: float = 2.0  # hazards closer than this (+ their radius) -> abort
+    # a site with a hazard seen this close (+ its radius) within this many seconds is not chosen:
+    # a person walking through is still about after the abort (the nearest-first re-selection
+    # otherwise walked onto their path twice in the evaluation)
+    hazard_memory_s: float = 30.0
     odometry_max_age_s: float = 1.0  # FINAL flies on telemetry corrected by the last odometry
     odometry_lost_timeout_s: float = 3.0
     # health and failsafes
@@ -632,6 +636,7 @@ class Mission:
         self._search_yaw: float | None = None
         self._excluded_areas: list[np.ndarray] = []
         self._excluded_sites: list[np.ndarray] = []
+        self._hazards: list[tuple[float, np.ndarray, float]] = []  # (seen at, xy, radius)
         self._request_id = 0
         self._tracking = False
         self._target_ground_xy: np.ndarray | None = None
@@ -921,6 +926,9 @@ class Mission:
         pos = _vec(ev.position, 3, "hazard.position")
         if ev.kind not in HAZARD_KINDS:
             raise MissionInputError(f"hazard.kind: {ev.kind!r} not in {HAZARD_KINDS}")
+        keep = ev.now_s - self.cfg.hazard_memory_s
+        self._hazards = [h for h in self._hazards if h[0] >= keep][-255:]
+        self._hazards.append((float(ev.now_s), pos[:2].copy(), max(0.0, float(ev.radius_m))))
         if self.phase == FINAL and self._site is not None and not self._final_blind and self.link_ok:
             d = float(np.linalg.norm(pos[:2] - self._site.position[:2]))
             if d <= self.cfg.site_clear_radius_m + max(0.0, float(ev.radius_m)):
@@ -1149,7 +1157,12 @@ class Mission:
 
     def _excluded(self, site: Site) -> bool:
         r = self.cfg.site_exclusion_radius_m
-        return any(float(np.linalg.norm(site.position[:2] - e)) <= r for e in self._excluded_sites)
+        xy = site.position[:2]
+        if any(float(np.linalg.norm(xy - e)) <= r for e in self._excluded_sites):
+            return True
+        keep = self.now_s - self.cfg.hazard_memory_s
+        clear = self.cfg.site_clear_radius_m
+        return any(t >= keep and float(np.linalg.norm(xy - h)) <= clear + hr for t, h, hr in self._hazards)
 
     def _best_site(self, sites) -> Site | None:
         ok = [s for s in sites if s.score >= self.cfg.min_site_score and not self._excluded(s)]

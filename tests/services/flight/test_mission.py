@@ -844,6 +844,29 @@ def test_final_aborts_and_climbs_when_the_site_becomes_invalid(spoil, reason):
     assert np.allclose(r.mission._site.position, alt_site.position), "the spoiled site is not chosen again"
 
 
+def test_a_site_near_a_recent_hazard_is_not_chosen_until_the_hazard_is_old():
+    # A person walks through the site (abort) and on past the nearest alternative: the
+    # re-selection must not land where they were seen seconds ago; once they are long gone
+    # (hazard_memory_s) that ground is fine again.
+    r = Scenario(M.MissionConfig(**FAST, hazard_memory_s=20.0))
+    near = M.Site(r.site_lio() + np.array([4.0, 0.0, 0.0]), 4.0, 0.0)
+    far = M.Site(r.site_lio() + np.array([15.0, 0.0, 0.0]), 4.0, 0.0)
+    r.extra_sites = [near, far]
+    _in_final_low(r)
+    r.send(M.Hazard(r.t, "person", r.site_lio() + np.array([0.5, 0.0, 0.0]), 0.4))
+    assert r.phase == M.ABORTED and "person" in r.mission.reason, r.mission.reason
+    r.send(M.Hazard(r.t, "person", near.position + np.array([1.5, 1.0, 0.0]), 0.4))  # not in FINAL: remembered
+    r.run_until(lambda r: r.phase == M.FINAL, 30, "next site")
+    assert np.allclose(r.mission._site.position, far.position), "chose the ground the person was just on"
+    assert r.mission._excluded(near) and not r.mission._excluded(far)
+    # long after the sighting that ground is eligible again
+    r2 = Scenario(M.MissionConfig(**FAST, hazard_memory_s=20.0))
+    r2.send(M.Hazard(r2.t, "person", near.position + np.array([1.5, 1.0, 0.0]), 0.4))
+    assert r2.mission._excluded(near) and not r2.mission._excluded(far)
+    r2.run(21.0)
+    assert not r2.mission._excluded(near), "a hazard older than hazard_memory_s still excludes"
+
+
 def test_final_follows_mapping_retest_of_its_site_not_the_ranking():
     # The site drops out of the top-k (another class took priority) and its score halves: the
     # re-test still passes it, so the landing goes on, onto the re-tested position.
