@@ -11,6 +11,7 @@ Used by `make demo` (tools/demo.py) and by the 30-trial evaluation (tools/eval_l
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -398,10 +399,16 @@ def run_trial(out: str | Path, opts: TrialOptions) -> TrialResult:
 
 
 def _world(opts: TrialOptions):
+    """The trial's scenario and world, as the simulator builds them (read-only here)."""
+    return _built_world(str(opts.scenario), opts.seed)
+
+
+@functools.lru_cache(maxsize=1)  # the intruder, the result and the picture share one (~0.5 s each)
+def _built_world(scenario: str, seed: int | None):
     from tools.sim.scenario import load_scenario
     from tools.sim.world import SimWorld
 
-    scn = load_scenario(opts.scenario, seed=opts.seed).resolved()
+    scn = load_scenario(scenario, seed=seed).resolved()
     return scn, SimWorld.from_scenario(scn)
 
 
