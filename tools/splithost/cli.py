@@ -7,8 +7,10 @@
     status    what runs where, link states, the last flight phase.
     run-loop  one closed-loop landing across the namespaces (needs the trained models).
 
-State lives in the run folder (`--run-dir`, default out/splithost): rig.json, logs/, events/,
-config/ and zenoh/ (the deploy configs adapted to the rig's addresses).
+Links are the secure deploy configs (deploy/zenoh/secure: mutual TLS, the router's access
+control by certificate) with a CA and host certificates made for the run; `--plain` uses the
+plain-TCP ones. State lives in the run folder (`--run-dir`, default out/splithost): rig.json,
+logs/, events/, config/, zenoh/ (the deploy configs adapted to the rig's addresses) and tls/.
 """
 
 from __future__ import annotations
@@ -66,7 +68,8 @@ def _options(args: argparse.Namespace) -> RigOptions:
             _out("note: tracker models missing, tracker disabled (vision tracker.enabled = false)")
         vision["tracker"] = {"enabled": False}
     return RigOptions(run_dir=Path(args.run_dir).resolve(), vehicle=args.vehicle, scenario=args.scenario,
-                      seed=args.seed, mission=_kv(args.mission), vision=vision, dashboard=args.dashboard)
+                      seed=args.seed, mission=_kv(args.mission), vision=vision, dashboard=args.dashboard,
+                      secure=not args.plain, ground_role=args.ground_role)
 
 
 def _print_where(rig: Rig) -> None:
@@ -163,7 +166,8 @@ def cmd_run_loop(args: argparse.Namespace) -> int:
         _out(_models_message(missing))
         return 2
     opts = RigOptions(run_dir=Path(args.run_dir).resolve(), vehicle="sim", scenario=args.scenario, seed=args.seed,
-                      observers=("cmp", "gcs"))
+                      observers=("cmp", "gcs"), secure=not args.plain, mission=_kv(args.mission),
+                      prefix=args.prefix)
     rig = Rig(opts)
     stop = {"why": None}
 
@@ -217,6 +221,11 @@ def build_parser() -> argparse.ArgumentParser:
     def run_dir(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--run-dir", default=str(DEFAULT_RUN), help=f"run folder (default {DEFAULT_RUN})")
 
+    def links(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--plain", action="store_true",
+                        help="plain TCP links (deploy/zenoh/*.json5) instead of the secure configs (mutual TLS "
+                             "and the router's access control, certificates made in <run>/tls)")
+
     u = sub.add_parser("up", help="create the namespaces and start everything")
     run_dir(u)
     u.add_argument("--vehicle", choices=("sim", "standalone"), default="sim",
@@ -228,6 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--dashboard", action="store_true", help="also `lars ground` in the ground namespace")
     u.add_argument("--mission", action="append", default=[], metavar="KEY=VALUE", help="mission override (repeatable)")
     u.add_argument("--wait", type=float, default=90.0, help="seconds to wait for the services to be alive")
+    u.add_argument("--ground-role", choices=("operator", "observer"), default="operator",
+                   help="the ground station's certificate (secure links)")
+    links(u)
     u.set_defaults(func=cmd_up)
     d = sub.add_parser("down", help="stop everything, delete the namespaces")
     run_dir(d)
@@ -244,6 +256,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--scenario", default="default")
     r.add_argument("--seed", type=int)
     r.add_argument("--timeout", type=float, default=420.0)
+    r.add_argument("--mission", action="append", default=[], metavar="KEY=VALUE", help="mission override (repeatable)")
+    r.add_argument("--prefix", default="lars", help="namespace name prefix (lars or lars-*)")
+    links(r)
     r.set_defaults(func=cmd_run_loop)
     return p
 

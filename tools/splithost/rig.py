@@ -37,6 +37,7 @@ log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY_ZENOH = REPO / "deploy" / "zenoh"
+DEPLOY_TLS_DIR = "/etc/lars/tls/"  # where the deploy configs expect the certificates
 MODELS = REPO / "services" / "vision" / "models"
 ZENOH_PORT = 7447
 MAVLINK_PORT = 14540  # each namespace has its own loopback: fixed ports never collide
@@ -72,6 +73,10 @@ class RigOptions:
     sim: dict[str, Any] = field(default_factory=dict)  # other SimConfig keys
     env: dict[str, str] = field(default_factory=dict)  # extra environment for every process
     python: str = sys.executable
+    # the deploy/zenoh/secure configs (mutual TLS on every link, the router's access control by
+    # certificate CN) with a CA and host certificates made for this run; False: plain TCP
+    secure: bool = True
+    ground_role: str = "operator"  # the ground station's certificate: operator or observer
 
     def __post_init__(self) -> None:
         self.run_dir = Path(self.run_dir)
@@ -80,6 +85,8 @@ class RigOptions:
         bad = set(self.services) - {"vision", "mapping", "flight"}
         if bad:
             raise ValueError(f"services {sorted(bad)}: choose from vision, mapping, flight")
+        if self.ground_role not in ("operator", "observer"):
+            raise ValueError(f"ground_role {self.ground_role!r}: 'operator' or 'observer'")
 
 
 # ---- configs --------------------------------------------------------------------------------------
@@ -87,9 +94,10 @@ class RigOptions:
 _ENDPOINTS = re.compile(r"(?P<head>\b(?P<kind>listen|connect)\s*:\s*\{\s*endpoints\s*:\s*)\[[^\]]*\]")
 
 
-def adapt_zenoh_config(src: Path, dst: Path, kind: str, endpoints: list[str]) -> Path:
-    """Copy a deploy/zenoh JSON5 file with its `listen` or `connect` endpoints replaced, and
-    check with Zenoh's own parser that the copy says exactly that."""
+def adapt_zenoh_config(src: Path, dst: Path, kind: str, endpoints: list[str], tls_dir: Path | None = None) -> Path:
+    """Copy a deploy/zenoh JSON5 file with its `listen` or `connect` endpoints replaced (and, with
+    `tls_dir`, its certificate paths moved from /etc/lars/tls to there), and check with Zenoh's
+    own parser that the copy says exactly that."""
     import zenoh
 
     text = src.read_text()
@@ -105,28 +113,55 @@ def adapt_zenoh_config(src: Path, dst: Path, kind: str, endpoints: list[str]) ->
     out = _ENDPOINTS.sub(repl, text)
     if n != 1:
         raise RigError(f"{src}: expected one `{kind}: {{ endpoints: [...] }}` entry, found {n}")
+    if tls_dir is not None:
+        if DEPLOY_TLS_DIR not in out:
+            raise RigError(f"{src}: no certificate path under {DEPLOY_TLS_DIR} to move to {tls_dir}")
+        out = out.replace(DEPLOY_TLS_DIR, f"{tls_dir}/")
     header = f"// adapted by tools/splithost from {src.relative_to(REPO) if src.is_relative_to(REPO) else src}\n"
     dst.write_text(header + out)
-    got = json.loads(zenoh.Config.from_file(str(dst)).get_json(f"{kind}/endpoints"))
+    cfg = zenoh.Config.from_file(str(dst))
+    got = json.loads(cfg.get_json(f"{kind}/endpoints"))
     if got != endpoints:
         raise RigError(f"{dst}: {kind}/endpoints reads back as {got}, not {endpoints}")
+    if tls_dir is not None:
+        ca = json.loads(cfg.get_json("transport/link/tls/root_ca_certificate"))
+        if not (ca and Path(ca).is_file()):
+            raise RigError(f"{dst}: root_ca_certificate {ca!r} is not a file")
     return dst
 
 
-def write_zenoh_configs(out: Path, topo: Topology, deploy_dir: Path = DEPLOY_ZENOH) -> dict[str, Path]:
-    """The four plain-TCP deploy configs adapted to the rig: router on the compute host listening
-    on both link addresses and loopback; vision -> 10.77.1.1; compute clients -> loopback;
-    ground -> 10.77.2.1. Returns {router, vision, compute, ground: path}."""
+def make_certificates(out: Path, topo: Topology) -> Path:
+    """A CA and the four deploy hosts' certificates (tools.certs) for this rig: the router's
+    (`compute`) names the addresses its clients dial (the two link addresses; loopback always)."""
+    from tools import certs
+
+    sans = [f"compute={topo.addr('inter', 'cmp')}", f"compute={topo.addr('radio', 'cmp')}"]
+    certs.generate(out, certs.parse_hosts(certs.DEFAULT_HOSTS, sans), force=True)
+    return out
+
+
+def write_zenoh_configs(out: Path, topo: Topology, deploy_dir: Path = DEPLOY_ZENOH, tls_dir: Path | None = None,
+                        ground_role: str = "operator") -> dict[str, Path]:
+    """The four deploy configs adapted to the rig: router on the compute host listening on both
+    link addresses and loopback; vision -> 10.77.1.1; compute clients -> loopback; ground ->
+    10.77.2.1. Plain TCP (deploy/zenoh/*.json5) without `tls_dir`; with it the secure variants
+    (deploy/zenoh/secure/*.json5: mutual TLS, the router's access control) using the
+    certificates in `tls_dir`, the ground station as `ground_role`. Returns {router, vision,
+    compute, ground: path}."""
     out.mkdir(parents=True, exist_ok=True)
     inter, radio = topo.addr("inter", "cmp"), topo.addr("radio", "cmp")
-    ep = lambda host: f"tcp/{host}:{ZENOH_PORT}"  # noqa: E731
+    secure = tls_dir is not None
+    proto = "tls" if secure else "tcp"
+    ep = lambda host: f"{proto}/{host}:{ZENOH_PORT}"  # noqa: E731
+    src = deploy_dir / "secure" if secure else deploy_dir
+    ground = f"ground-{ground_role}.json5" if secure else "ground-client.json5"
     plan = {
         "router": ("router.json5", "listen", [ep(inter), ep(radio), ep("127.0.0.1")]),
         "vision": ("vision-client.json5", "connect", [ep(inter)]),
         "compute": ("compute-client.json5", "connect", [ep("127.0.0.1")]),
-        "ground": ("ground-client.json5", "connect", [ep(radio)]),
+        "ground": (ground, "connect", [ep(radio)]),
     }
-    return {name: adapt_zenoh_config(deploy_dir / f, out / f, kind, eps) for name, (f, kind, eps) in plan.items()}
+    return {name: adapt_zenoh_config(src / f, out / f, kind, eps, tls_dir) for name, (f, kind, eps) in plan.items()}
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -300,7 +335,8 @@ class Rig:
             f.unlink()
         netns.delete_stale(self.topo)
         netns.create(self.topo)
-        zen = write_zenoh_configs(self.run_dir / "zenoh", self.topo)
+        tls = make_certificates(self.run_dir / "tls", self.topo) if self.opts.secure else None
+        zen = write_zenoh_configs(self.run_dir / "zenoh", self.topo, tls_dir=tls, ground_role=self.opts.ground_role)
         self.configs = {**write_service_configs(self.opts, zen), **{f"zenoh-{k}": v for k, v in zen.items()}}
         self._define_procs()
         self.save()
@@ -337,7 +373,7 @@ class Rig:
             specs[s] = [*cli, "run", s, "--config", str(cfg[s]), "--write-config", out]
         if self.opts.dashboard:
             specs["ground"] = [*cli, "ground", "--zenoh-config", str(cfg["zenoh-ground"]), "--vehicle",
-                               self.opts.vehicle_id, "--role", "operator", "--http", "127.0.0.1:8080"]
+                               self.opts.vehicle_id, "--role", self.opts.ground_role, "--http", "127.0.0.1:8080"]
         self.procs = {n: Proc(n, self.topo.ns(ROLE_OF[n]), argv, str(self.run_dir / "logs" / f"{n}.log"))
                       for n, argv in specs.items()}
 

@@ -6,17 +6,20 @@ observer (tools.splithost.observe) in the compute and/or ground namespace. The m
 runs the simulator (small world, low sensor rates) so that mapping builds a map. The mission
 stays in SEARCH (no candidate is ever big enough), so every phase change is a failsafe's.
 Times are measured from the fault (time.monotonic(), which the namespaces share) to the event
-the compute host's observer received.
+the compute host's observer received. Every link is the secure deploy configs' (mutual TLS, the
+router's access control) with certificates made for the run, as on the vehicle.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import subprocess
 import time
 
 import pytest
+import zenoh
 
 from tools.splithost import faults, netns
 from tools.splithost.rig import Rig
@@ -53,6 +56,8 @@ def test_inter_host_link_down_vision_lost_hold_then_search_and_recovery(netns_ok
     with Rig(opts) as rig:
         _wait_phase(rig, "SEARCH", 45)
         ev = rig.events["cmp"]
+        assert json.loads(zenoh.Config.from_file(str(rig.configs["zenoh-vision"])).get_json("connect/endpoints")) == [
+            f"tls/{rig.topo.addr('inter', 'cmp')}:7447"], "the rig is not on the secure configs"
         # 1. a short outage: the lease runs out, flight HOLDs; the link back, vision's token reappears, SEARCH resumes
         t = faults.link_down(rig, "inter", "vis")
         gone = _wait_alive(rig, "vision", False, 5, since=t)

@@ -15,6 +15,7 @@ from tools.splithost.rig import (
     RigError,
     RigOptions,
     adapt_zenoh_config,
+    make_certificates,
     write_service_configs,
     write_zenoh_configs,
 )
@@ -53,6 +54,32 @@ def test_deploy_configs_adapted_to_the_rig(tmp_path):
     assert read["router"].get_json("scouting/multicast/enabled") == "false"
     for p in files.values():
         assert "192.168." not in p.read_text().split("\n", 1)[1].split("//")[0], f"{p}: a deploy address was left"
+
+
+def test_secure_deploy_configs_adapted_with_the_runs_certificates(tmp_path):
+    import zenoh
+    from cryptography import x509
+
+    topo = netns.Topology("lars")
+    tls = make_certificates(tmp_path / "tls", topo)
+    files = write_zenoh_configs(tmp_path / "zenoh", topo, tls_dir=tls, ground_role="observer")
+    read = {k: zenoh.Config.from_file(str(p)) for k, p in files.items()}
+    assert json.loads(read["router"].get_json("listen/endpoints")) == [
+        "tls/10.77.1.1:7447", "tls/10.77.2.1:7447", "tls/127.0.0.1:7447"]
+    assert json.loads(read["vision"].get_json("connect/endpoints")) == ["tls/10.77.1.1:7447"]
+    assert json.loads(read["ground"].get_json("connect/endpoints")) == ["tls/10.77.2.1:7447"]
+    assert read["router"].get_json("access_control/enabled") == "true"
+    cert = {k: json.loads(c.get_json("transport/link/tls/connect_certificate")) for k, c in read.items()}
+    assert cert == {"router": str(tls / "compute.pem"), "vision": str(tls / "vision.pem"),
+                    "compute": str(tls / "compute.pem"), "ground": str(tls / "ground-obs.pem")}
+    for p in files.values():
+        code = "\n".join(ln.split("//")[0] for ln in p.read_text().splitlines())
+        assert "/etc/lars/tls" not in code, f"{p}: a deploy certificate path was left"
+    # the router's certificate names every address a client of the rig dials
+    c = x509.load_pem_x509_certificate((tls / "compute.pem").read_bytes())
+    ips = {str(i) for i in c.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+           .get_values_for_type(x509.IPAddress)}
+    assert {"10.77.1.1", "10.77.2.1", "127.0.0.1"} <= ips
 
 
 def test_adapt_refuses_a_file_without_the_entry(tmp_path):
