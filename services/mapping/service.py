@@ -67,10 +67,15 @@ class LioSettings(StrictModel):
     # the autopilot estimate (flight/telemetry) holds x, y and yaw where the ground is flat and the
     # LiDAR cannot (eval_lio: 20-67 m drift without it on flat ground, 0.14-0.18 m with it)
     use_autopilot_prior: bool = True
-    # 0.2 m: over a flat pad the descent is degenerate in x/y and the LIO frame wandered 1.5 m
-    # in 20 s under a 1 m prior (the touchdown then misses the mapped site by as much); at 0.2 m
-    # it follows the autopilot there, 0.06 m over FINAL (tests/tools/test_closed_loop.py world)
-    prior_position_std_m: float = Field(0.2, gt=0)
+    # horizontal sigma of the autopilot position per telemetry message. It is what x and y follow
+    # (prior_axes "xy_yaw"): a loose one lets the filter trust its own IMU-integrated position
+    # instead, which drifts. Under a 1 m prior the LIO frame wandered 1.5 m in 20 s over a flat
+    # pad; at 0.2 m it still left the autopilot by 0.4-1.2 m during FINAL descents
+    # (tests/tools/test_closed_loop.py, trace.npz; one touchdown on the pad's edge); at 0.05 m
+    # it stays within 0.04 m median, 0.18 m max, and the touchdown's own error fell from 0.09 to
+    # 0.04 m (one CI-world flight each)
+    prior_position_std_m: float = Field(0.05, gt=0)
+    prior_height_std_m: float = Field(0.2, gt=0)  # used where the LiDAR does not hold z
     prior_attitude_std_deg: float = Field(2.0, gt=0)
     # which axes the prior holds: "xy_yaw" always (the LiDAR keeps z, roll, pitch), or only the
     # "degenerate" ones. Degenerate-only let the LIO frame wander 0.6-2 m from the autopilot's
@@ -263,7 +268,8 @@ class MappingService(Service):
         tel = self.telemetry.drain()
         if self.config.lio.use_autopilot_prior and tel:
             s = self.config.lio
-            cov = np.diag([s.prior_position_std_m ** 2] * 3 + [np.radians(s.prior_attitude_std_deg) ** 2] * 3)
+            cov = np.diag([s.prior_position_std_m ** 2] * 2 + [s.prior_height_std_m ** 2]
+                          + [np.radians(s.prior_attitude_std_deg) ** 2] * 3)
             for t in tel:
                 self.lio.add_prior(t.stamp_ns, t.position_m, t.quat_xyzw, cov)
         for c in self.commands.drain():

@@ -7,6 +7,7 @@ points and ``T_map_body`` refer to it. Inputs arrive on one clock per sensor: Li
 
 from __future__ import annotations
 
+import bisect
 import logging
 from collections import Counter
 from dataclasses import dataclass, field
@@ -15,7 +16,7 @@ import numpy as np
 
 from .deskew import deskew
 from .features import ring_curvature, ring_order, select_plane_features
-from .geometry import make_T, quat_xyzw_to_rot, rot_to_quat_xyzw, so3_log
+from .geometry import make_T, quat_xyzw_to_rot, rot_to_quat_xyzw, so3_exp, so3_log
 from .imu import ImuBuffer, ImuNoise, NavState, propagate, static_init
 from .registration import PosePrior, RegistrationConfig, UpdateResult, iterated_update
 from .voxel_map import VoxelMap
@@ -417,14 +418,26 @@ class LioPipeline:
         return so3_log(a.R_map_body.T @ b.R_map_body) / ((tb - ta) * 1e-9)
 
     def _current_prior(self, t_ref: int) -> PosePrior | None:
-        best = None
-        for ts, pr in reversed(self._priors):
-            if abs(ts - t_ref) <= self.cfg.prior_max_age_ns:
-                best = pr
-                break
-            if ts < t_ref - self.cfg.prior_max_age_ns:
-                break
-        return best
+        """The external pose at `t_ref`: interpolated between the entries either side of it (the
+        position linearly, the attitude on SO(3)) when both are within prior_max_age_ns, else the
+        nearest entry within that age, else None. The newest entry was taken up to 0.2 s after
+        the sweep (sweeps are processed late), 0.4 m away at 2 m/s."""
+        age = self.cfg.prior_max_age_ns
+        if not self._priors:
+            return None
+        stamps = [ts for ts, _ in self._priors]
+        k = bisect.bisect_left(stamps, t_ref)
+        before = self._priors[k - 1] if k > 0 else None
+        after = self._priors[k] if k < len(self._priors) else None
+        if before is not None and after is not None and t_ref - before[0] <= age and after[0] - t_ref <= age:
+            (ta, a), (tb, b) = before, after
+            if tb == t_ref:
+                return b
+            f = (t_ref - ta) / (tb - ta)
+            R = a.R_map_body @ so3_exp(f * so3_log(a.R_map_body.T @ b.R_map_body))
+            return PosePrior(R, a.p_map_m + f * (b.p_map_m - a.p_map_m), b.information)
+        near = min((e for e in (before, after) if e is not None), key=lambda e: abs(e[0] - t_ref))
+        return near[1] if abs(near[0] - t_ref) <= age else None
 
     def _update(self, pred: NavState, P_pred: np.ndarray, feats_b: np.ndarray, t_ref: int) -> UpdateResult:
         prior = self._current_prior(t_ref)

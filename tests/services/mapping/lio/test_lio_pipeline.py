@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from services.mapping.lio import LioConfig, LioPipeline, ate, rpe
+from services.mapping.lio.geometry import rot_to_quat_xyzw, so3_exp, so3_log
 
 
 def _config(traj, **kw):
@@ -124,7 +125,7 @@ def test_rejected_registrations_fall_back_to_the_external_pose():
     # Map matches are refused (max_correction_m tiny) while the IMU has a 2.5 m/s^2 lateral bias:
     # keeping the bare IMU prediction lets it run away (and once far off, every later match is
     # refused too: the closed loop saw km). With an external pose refused sweeps fuse it instead.
-    from services.mapping.lio.geometry import rot_to_quat_xyzw
+
     from services.mapping.lio.registration import RegistrationConfig
 
     traj = synth.Hover(z=6.0, vx=0.6, yaw_end=0.3)
@@ -163,7 +164,7 @@ def test_prior_axes_decide_who_holds_x_y_over_structure(axes):
     # over clutter the LiDAR constrains every axis; the autopilot's position is 0.5 m off in x
     # (a GNSS bias). "degenerate": the LiDAR holds x/y, the bias is ignored; "xy_yaw": the LIO
     # frame follows the autopilot in x/y (and yaw) while the LiDAR still holds the height.
-    from services.mapping.lio.geometry import rot_to_quat_xyzw
+
     from services.mapping.lio.registration import RegistrationConfig
 
     traj = synth.Trajectory(t_hover=0.5, t_end=4.0, z0=8.0, z_end=5.0, dx=2.0, dy=1.0, yaw_end=0.3)
@@ -194,7 +195,7 @@ def test_a_restart_in_flight_starts_at_the_external_pose(from_prior):
     # take-off and yawed, with the service's prior settings (x, y, yaw held by the autopilot's
     # pose). With init_from_prior the new LIO starts where the autopilot says (velocity from its
     # recent track) and maps in its frame; without, at (0, 0, 0) yaw 0, the map 8 m off.
-    from services.mapping.lio.geometry import rot_to_quat_xyzw
+
     from services.mapping.lio.registration import RegistrationConfig
 
     traj = synth.Trajectory(t_hover=0.5, t_end=6.5, z0=10.0, z_end=4.0, dx=6.0, dy=2.0, yaw_end=0.8)
@@ -225,3 +226,24 @@ def test_a_restart_in_flight_starts_at_the_external_pose(from_prior):
     else:
         assert pipe.stats["initialised_from_prior"] == 0
         assert np.linalg.norm(d[0]) >= 5.0, "without the prior the restart starts a frame at the origin"
+
+
+def test_the_external_pose_is_interpolated_to_the_sweep_time():
+    # Telemetry arrives at its own rate (6-10 Hz) and sweeps are registered late, so the newest
+    # pose may be 0.2 s after the sweep: 0.4 m at 2 m/s. The pose used is the one at the sweep's
+    # reference time, between the entries either side of it.
+    pipe = LioPipeline(LioConfig())
+    cov = np.diag([0.04] * 3 + [1e-3] * 3)
+    R1 = so3_exp(np.array([0.0, 0.0, 0.2]))
+    assert pipe.add_prior(1_000_000_000, [0.0, 0.0, 5.0], [0, 0, 0, 1], cov)
+    assert pipe.add_prior(1_150_000_000, [0.3, -0.6, 5.0], rot_to_quat_xyzw(R1), cov)
+    pr = pipe._current_prior(1_050_000_000)
+    np.testing.assert_allclose(pr.p_map_m, [0.1, -0.2, 5.0], atol=1e-9)
+    np.testing.assert_allclose(so3_log(pr.R_map_body), [0.0, 0.0, 0.2 / 3], atol=1e-9)
+    # outside the entries: the nearest within prior_max_age_ns, else none
+    np.testing.assert_allclose(pipe._current_prior(1_300_000_000).p_map_m, [0.3, -0.6, 5.0])
+    np.testing.assert_allclose(pipe._current_prior(900_000_000).p_map_m, [0.0, 0.0, 5.0])
+    assert pipe._current_prior(1_400_000_000) is None and pipe._current_prior(700_000_000) is None
+    # a gap wider than the age on one side: the near entry alone
+    assert pipe.add_prior(1_700_000_000, [3.0, 0.0, 5.0], [0, 0, 0, 1], cov)
+    np.testing.assert_allclose(pipe._current_prior(1_200_000_000).p_map_m, [0.3, -0.6, 5.0])
