@@ -339,7 +339,7 @@ def _dec_array(a: Arr, v: Any, dims: dict[str, int]) -> np.ndarray:
     if type(shape) is not list or len(shape) != len(a.shape):
         raise _fail(f"shape {shape!r}, expected {len(a.shape)} dims")
     n = 1
-    for i, (got, want) in enumerate(zip(shape, a.shape)):
+    for i, (got, want) in enumerate(zip(shape, a.shape, strict=False)):
         if type(got) is not int or got < 0:
             raise _fail(f"bad shape {shape!r}")
         if want is not None:

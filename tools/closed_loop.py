@@ -421,7 +421,7 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
         if not phases or phases[-1][1] != s.phase:
             phases.append((round(t, 2), s.phase, s.reason))
     durations: dict[str, float] = {}
-    for (ta, pa, _), (tb, _, _) in zip(phases, phases[1:] + [(round(duration, 2), "", "")]):
+    for (ta, pa, _), (tb, _, _) in zip(phases, phases[1:] + [(round(duration, 2), "", "")], strict=False):
         durations[pa] = durations.get(pa, 0.0) + (tb - ta)
     aborts = sum(1 for _, p, _ in phases if p == "ABORTED")
     # the site of the last FINAL: the mission's target there (LIO map frame, origin at the start pose)
@@ -508,7 +508,7 @@ def _picture(out: Path, opts: TrialOptions, w: _Watch, res: TrialResult, px_per_
         P = np.asarray(w.snapshot.points, float)
         wx = cx + math.cos(yaw0) * P[:, 0] - math.sin(yaw0) * P[:, 1]
         wy = cy + math.sin(yaw0) * P[:, 0] + math.cos(yaw0) * P[:, 1]
-        for x, y, lab in zip(wx[::3], wy[::3], w.snapshot.labels[::3]):
+        for x, y, lab in zip(wx[::3], wy[::3], w.snapshot.labels[::3], strict=False):
             u, v = px(x, y)
             if 0 <= u < n and 0 <= v < n:
                 img[v, u] = pal[int(lab)]

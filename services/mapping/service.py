@@ -260,7 +260,7 @@ class MappingService(Service):
     # ---- inputs -----------------------------------------------------------------------------
     def _feed_inputs(self) -> None:
         for batch in self.imu.drain():
-            for t, g, a in zip(batch.stamp_ns.tolist(), batch.gyro_radps, batch.accel_mps2):
+            for t, g, a in zip(batch.stamp_ns.tolist(), batch.gyro_radps, batch.accel_mps2, strict=False):
                 self.lio.add_imu(int(t), g, a)
             self._last_imu_ns = max(self._last_imu_ns, int(batch.stamp_ns[-1]))
         for m in self.mask_q.drain():

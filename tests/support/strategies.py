@@ -141,7 +141,7 @@ def assert_same(a, b, path="msg"):
         assert (math.isnan(a) and math.isnan(b)) or a == b, f"{path}: {a} != {b}"
     elif isinstance(a, list):
         assert len(a) == len(b), f"{path}: list length"
-        for i, (x, y) in enumerate(zip(a, b)):
+        for i, (x, y) in enumerate(zip(a, b, strict=False)):
             assert_same(x, y, f"{path}[{i}]")
     elif isinstance(a, dict):
         assert a.keys() == b.keys(), f"{path}: dict keys"

@@ -62,9 +62,9 @@ def codec_cost(msgs, raw, n):
     rows = {}
     for name, msg in msgs.items():
         wire = msg.encode()
-        ours = _time(lambda: decode(msg.encode()), n)
+        ours = _time(lambda msg=msg: decode(msg.encode()), n)
         fl = raw[name]
-        floor = _time(lambda: np.frombuffer(msgpack.unpackb(msgpack.packb(fl)), np.uint8), n)
+        floor = _time(lambda fl=fl: np.frombuffer(msgpack.unpackb(msgpack.packb(fl)), np.uint8), n)
         rows[name] = {"bytes": len(wire), "codec_us": ours, "floor_us": floor, "ratio": ours / floor}
     return rows
 
@@ -83,7 +83,7 @@ def e2e(msgs, raw, n, warmup=50):
                 done = threading.Event()
                 state = {"t0": 0}
 
-                def on_sample(s, variant=variant):
+                def on_sample(s, variant=variant, lat=lat, state=state, done=done):
                     data = s.payload.to_bytes()
                     if variant == "ours":
                         decode(data)

@@ -88,7 +88,7 @@ def test_sd_notify_ready_and_watchdog(tmp_path, router_endpoint, subprocess_env)
         assert t_ready is not None, got
         pings = [t for t, x in got if x == "WATCHDOG=1"]
         assert len(pings) >= 4, got
-        gaps = [b - a for a, b in zip(pings, pings[1:])]
+        gaps = [b - a for a, b in zip(pings, pings[1:], strict=False)]
         assert max(gaps) < 0.4, f"watchdog gaps {gaps} exceed the 0.4 s timeout"
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=5) == 0
