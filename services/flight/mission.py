@@ -179,7 +179,11 @@ class MissionConfig:
     preflight_timeout_s: float = 60.0
     takeoff_timeout_s: float = 40.0
     search_timeout_s: float = 300.0
-    approach_timeout_s: float = 90.0
+    approach_timeout_s: float = 90.0  # from the area's choice, across track-LOST holds
+    # the tracked ground point may not wander further than this from where the candidate was
+    # when chosen: beyond, the track slid along something (a long road) and is no longer the
+    # area chosen (an evaluation flight followed a road 100 m to the world's edge)
+    approach_max_drift_m: float = 20.0
     map_timeout_s: float = 60.0
     select_timeout_s: float = 30.0
     approval_timeout_s: float = 60.0
@@ -640,6 +644,8 @@ class Mission:
         self._request_id = 0
         self._tracking = False
         self._target_ground_xy: np.ndarray | None = None
+        self._approach_origin_xy: np.ndarray | None = None  # the candidate's ground point when chosen
+        self._approach_since: float | None = None
         self._approach_yaw: float | None = None
         self._rerequest_pending = False
         self._hold_xy: np.ndarray | None = None
@@ -818,7 +824,10 @@ class Mission:
         timeout = self.cfg.approval_timeout_s if (self.phase == SELECT and self._awaiting) else None
         if timeout is None:
             timeout = self._hold_timeout() if self.phase == HOLD else self.cfg.phase_timeout_s(self.phase)
-        if timeout is not None and self._phase_time() > timeout:
+        elapsed = self._phase_time()
+        if self.phase == APPROACH and self._approach_since is not None:
+            elapsed = self.now_s - self._approach_since  # the LOST/reacquired holds do not restart it
+        if timeout is not None and elapsed > timeout:
             self._on_timeout()
             return
         step = self._STEP.get(self.phase)
@@ -1078,6 +1087,8 @@ class Mission:
 
     def _on_timeout(self) -> None:
         p, t = self.phase, self._phase_time()
+        if p == APPROACH and self._approach_since is not None:
+            t = self.now_s - self._approach_since
         why = f"{p} timeout ({t:.0f} s)"
         if p == PREFLIGHT:
             if self._airborne():
@@ -1237,6 +1248,8 @@ class Mission:
         self._tracking = False
         self._track = None
         self._target_ground_xy = ground_xy
+        self._approach_origin_xy = None if ground_xy is None else np.asarray(ground_xy, float).copy()
+        self._approach_since = self.now_s
         self._approach_yaw = self._yaw()
         bbox = None if candidate is None or candidate.bbox_xywh is None else np.asarray(candidate.bbox_xywh, float)
         self._emit(RequestTrack(self._request_id, None if candidate is None else candidate.id,
@@ -1450,6 +1463,13 @@ class Mission:
         else:  # nadir approximation, as of now
             off_map = camera_offset_to_map(tr.offset_m, self._yaw(), self._R_cam)
             self._target_ground_xy = self._pos()[:2] + off_map
+        if self._approach_origin_xy is None:
+            self._approach_origin_xy = self._target_ground_xy.copy()
+        drift = float(np.linalg.norm(self._target_ground_xy - self._approach_origin_xy))
+        if drift > c.approach_max_drift_m:
+            self._target_ground_xy = self._approach_origin_xy  # exclude where the area was chosen
+            self._search_elsewhere(f"track drifted {drift:.0f} m from the chosen area")
+            return
         v_xy = clip_norm(c.approach_gain_per_s * off_map, c.approach_max_xy_speed_m_s)
         err = float(np.linalg.norm(off_map))
         h = self._height()

@@ -644,6 +644,37 @@ def test_track_lost_timeout_searches_elsewhere_and_excludes_the_area():
     assert r.phase == M.SEARCH, "an area that failed is not approached again"
 
 
+def test_a_track_that_slides_away_from_the_chosen_area_is_given_up():
+    # The tracked ground point slides along (a long road) at 1.5 m/s: once it is more than
+    # approach_max_drift_m from where the candidate was chosen, the area is given up, and that
+    # place excluded (an evaluation flight followed a road 100 m to the world's edge).
+    r = Scenario(M.MissionConfig(**FAST, approach_max_drift_m=20.0))
+    r.to_phase(M.APPROACH)
+    origin = r.target.copy()
+    while r.phase in (M.APPROACH, M.HOLD) and r.t < 120:
+        r.target = r.target + np.array([0.15, 0.0])
+        r.tick()
+    assert r.phase == M.SEARCH and "drifted" in r.mission.reason, r.mission.reason
+    moved = float(np.linalg.norm(r.target - origin))
+    assert 20.0 <= moved <= 24.0, f"given up after the target moved {moved:.1f} m"
+    assert any(np.linalg.norm(e - origin) < 3.0 for e in r.mission._excluded_areas), r.mission._excluded_areas
+    assert r.of(M.StopTrack)
+
+
+def test_approach_timeout_counts_across_track_lost_holds():
+    # A track that flaps LOST/reacquired every second never lets the vehicle centre; each
+    # reacquisition resumes APPROACH, but its timeout counts from the area's choice.
+    r = Scenario(M.MissionConfig(**FAST, approach_timeout_s=20.0, approach_max_xy_speed_m_s=0.5),
+                 target=(150.0, 0.0))
+    r.to_phase(M.APPROACH)
+    t0 = r.t
+    while r.phase in (M.APPROACH, M.HOLD) and r.t < t0 + 60:
+        r.track_state = "LOST" if int(r.t - t0) % 2 else "TRACKING"
+        r.tick()
+    assert r.phase == M.SEARCH and "APPROACH timeout" in r.mission.reason, r.mission.reason
+    assert r.t - t0 <= 20.0 + 1.5, f"gave up {r.t - t0:.1f} s after the choice"
+
+
 # ---- map and select --------------------------------------------------------------------------
 
 
