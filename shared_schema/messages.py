@@ -112,9 +112,13 @@ class ImuBatch(Message):
 # ---- vision ---------------------------------------------------------------------------------
 
 
-@message("label_mask")
+@message("label_mask", version=2)
 class LabelMask(Message):
-    """Per-pixel class labels (H,W) uint8, zlib-compressed (lossless) or raw."""
+    """Per-pixel class labels (H,W) uint8, zlib-compressed (lossless) or raw.
+
+    valid_depth_m: (min, max) m, the view distances along the optical axis the model was trained
+    on (its training altitudes), so a consumer can ignore labels seen from outside them; None:
+    the model does not say. (Version 2 added it.)"""
 
     stamp_ns: int
     seq: int
@@ -125,9 +129,12 @@ class LabelMask(Message):
     data: bytes
     class_digest: str
     model: str
+    valid_depth_m: Annotated[np.ndarray, Arr(F8, (2,))] | None = None
 
     def validate(self) -> None:
         _now_ok(self.stamp_ns)
+        if self.valid_depth_m is not None and not 0 <= self.valid_depth_m[0] <= self.valid_depth_m[1]:
+            raise SchemaError(f"label_mask.valid_depth_m: need 0 <= min <= max, got {self.valid_depth_m.tolist()}")
         if (self.height, self.width) != (self.info.height, self.info.width):
             raise SchemaError("label_mask.height/width: do not match info")
         if self.encoding == "raw" and len(self.data) != self.height * self.width:
@@ -135,14 +142,16 @@ class LabelMask(Message):
 
     @classmethod
     def from_labels(cls, labels: np.ndarray, *, stamp_ns: int, seq: int, info: CameraInfo,
-                    class_digest: str, model: str, compress: bool = True, level: int = 1) -> LabelMask:
+                    class_digest: str, model: str, compress: bool = True, level: int = 1,
+                    valid_depth_m: tuple[float, float] | None = None) -> LabelMask:
         """labels: (H,W) uint8 class indices."""
         labels = np.ascontiguousarray(labels, dtype=np.uint8)
         raw = labels.tobytes()
         return cls(stamp_ns=stamp_ns, seq=seq, info=info, encoding="zlib" if compress else "raw",
                    height=labels.shape[0], width=labels.shape[1],
                    data=zlib.compress(raw, level) if compress else raw,
-                   class_digest=class_digest, model=model)
+                   class_digest=class_digest, model=model,
+                   valid_depth_m=None if valid_depth_m is None else np.asarray(valid_depth_m, np.float64))
 
     def labels(self) -> np.ndarray:
         """(H,W) uint8 class indices; raises SchemaError on corrupt data or bad values."""

@@ -91,11 +91,13 @@ class FusionSettings(StrictModel):
     max_mask_age_ms: float = Field(150.0, gt=0)  # a sweep with no mask this close in time stays unlabelled
     max_range_m: float = Field(40.0, gt=0)  # only points this near the vehicle are labelled
     # a mask seen from closer than this (median depth along the optical axis of the points it
-    # labels) is not fused; the points still are, unlabelled. The shipped segmentation model was
-    # trained on views from 5-60 m and below about 4 m calls the paved pad sand: fused, those
-    # labels cut the region under the descending vehicle and its site failed near_edge at 2-4 m
-    # (closed loop, default+gusts seed 108, three aborts in a row). 0 fuses every mask.
-    min_label_depth_m: float = Field(5.0, ge=0)
+    # labels) is not fused; the points still are, unlabelled. None (default): the lower end of
+    # the mask's own valid_depth_m, the view distances its model was trained on (from the ONNX
+    # metadata; every mask is fused when it carries none); a number overrides it, 0 fuses every
+    # mask. The shipped segmentation model was trained on views from 5-60 m and below about 4 m
+    # calls the paved pad sand: fused, those labels cut the region under the descending vehicle
+    # and its site failed near_edge at 2-4 m (closed loop, default+gusts seed 108, three aborts).
+    min_label_depth_m: float | None = Field(None, ge=0)
 
 
 class SitesSettings(StrictModel):
@@ -186,6 +188,14 @@ class PoseHistory:
     def clear(self) -> None:
         self._t.clear()
         self._T.clear()
+
+
+def min_label_depth(mask: msg.LabelMask, configured: float | None) -> float:
+    """The view distance (m) below which `mask` is not fused: the configured one, else the lower
+    end of the view distances the mask's model was trained on, else 0 (no limit)."""
+    if configured is not None:
+        return float(configured)
+    return 0.0 if mask.valid_depth_m is None else float(mask.valid_depth_m[0])
 
 
 def site_message(s) -> msg.LandingSite:
@@ -400,8 +410,9 @@ class MappingService(Service):
                 T_camera_map = np.linalg.inv(T_map_camera)
                 labels[near] = label_points(points_map[near], T_camera_map, mask.info.K, mask.info.dist, img)
                 seen = labels >= 0
-                if f.min_label_depth_m > 0 and seen.any() and float(np.median(
-                        points_map[seen] @ T_camera_map[2, :3] + T_camera_map[2, 3])) < f.min_label_depth_m:
+                min_depth = min_label_depth(mask, f.min_label_depth_m)
+                if min_depth > 0 and seen.any() and float(np.median(
+                        points_map[seen] @ T_camera_map[2, :3] + T_camera_map[2, 3])) < min_depth:
                     labels[:] = -1  # too close for the model: geometry only
                     self.stats.count("sweeps_unlabelled_too_close")
                 else:

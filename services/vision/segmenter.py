@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -77,6 +78,17 @@ class ModelContract:
     extra: dict[str, str] = field(default_factory=dict)
 
     _JSON_KEYS = ("input_size_hw", "class_names", "mean", "std", "outputs", "metrics", "training_data")
+
+    @property
+    def view_range_m(self) -> tuple[float, float] | None:
+        """(min, max) m: the altitudes of the training views (a simulator dataset records them
+        in training_data.meta.config.altitude_m), i.e. the view distances the model knows;
+        None when the training data does not say (a colour-coded dataset)."""
+        try:
+            lo, hi = (float(v) for v in self.training_data["meta"]["config"]["altitude_m"])
+        except (KeyError, TypeError, ValueError):
+            return None
+        return (lo, hi) if math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi else None
 
     def to_metadata(self) -> dict[str, str]:
         """The ``metadata_props`` key -> string value mapping for an ONNX file."""

@@ -145,6 +145,9 @@ class VisionService(Service):
                                    inter_op_threads=sc.inter_op_threads)
         self.model_name = f"{Path(sc.model).name}@{self.segmenter.contract.model_version}"
         self.digest = class_table_digest()
+        rng = self.segmenter.contract.view_range_m
+        log.info("segmentation model %s, trained on views from %s", self.model_name,
+                 f"{rng[0]:g}-{rng[1]:g} m" if rng else "unknown distances (masks carry no valid_depth_m)")
         self.tracker = self._make_tracker(cfg.tracker)
         self.camera = make_camera(cfg.camera, self.stats)
         self.camera.start(bus)
@@ -239,7 +242,8 @@ class VisionService(Service):
     def _segment(self, frame: Frame) -> np.ndarray:
         labels = self.segmenter.segment(frame.image_rgb)
         self.pub_mask.put(msg.LabelMask.from_labels(labels, stamp_ns=frame.stamp_ns, seq=frame.seq, info=frame.info,
-                                                    class_digest=self.digest, model=self.model_name))
+                                                    class_digest=self.digest, model=self.model_name,
+                                                    valid_depth_m=self.segmenter.contract.view_range_m))
         alt = self.altitude_m()
         sc = self.config.segmentation
         cands = extract_candidates(labels, frame.info.K, alt if alt and alt > 0.5 else None,

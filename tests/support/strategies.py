@@ -109,7 +109,8 @@ def _generic(draw, cls):
                                         max_size=info.width * info.height)), np.uint8).reshape(info.height, info.width)
         return m.LabelMask.from_labels(labels, stamp_ns=kwargs["stamp_ns"], seq=kwargs["seq"], info=info,
                                        class_digest=kwargs["class_digest"], model=kwargs["model"],
-                                       compress=draw(st.booleans()))
+                                       compress=draw(st.booleans()),
+                                       valid_depth_m=draw(st.none() | st.tuples(st.floats(0, 50), st.floats(50, 1e3))))
     if cls is m.SimWalker:
         n = draw(st.integers(2, SMALL_DIM))
         kwargs["path_m"] = np.array(draw(st.lists(st.floats(-1e4, 1e4), min_size=2 * n, max_size=2 * n))).reshape(n, 2)

@@ -59,7 +59,7 @@ def test_descent_gives_odometry_map_and_a_site(mapping, client_settings):
         bus.subscribe(MAPPING_SITES, sites.put)
         bus.subscribe(MAPPING_MAP, maps.put)
         # below 4.5 m the masks turn to sand, as the shipped model does out of its training range:
-        # fusion.min_label_depth_m (5 m) must keep them out of the map
+        # the masks say that range starts at 5 m (valid_depth_m), so they must stay out of the map
         synth.publish_descent(bus, traj, world, K, PAVED, corrupt_at=30, label_below=(4.5, SAND))
         time.sleep(1.5)
         odos = odo.drain()
@@ -125,3 +125,18 @@ def test_descent_gives_odometry_map_and_a_site(mapping, client_settings):
         while mapping.stats.snapshot()[0].get("map_resets", 0) < 1 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert mapping.stats.snapshot()[0].get("map_resets") == 1
+
+
+def test_the_closest_fused_view_comes_from_the_masks_model_unless_configured():
+    from services.mapping.service import min_label_depth
+    from shared_schema import decode_as
+
+    info = m.CameraInfo(4, 4, K, np.zeros(5))
+    mk = lambda rng: m.LabelMask.from_labels(np.zeros((4, 4), np.uint8), stamp_ns=1, seq=1, info=info,  # noqa: E731
+                                             class_digest="x", model="x", valid_depth_m=rng)
+    assert min_label_depth(mk((5.0, 60.0)), None) == 5.0  # the model's training views
+    assert min_label_depth(mk((12.0, 90.0)), None) == 12.0
+    assert min_label_depth(mk(None), None) == 0.0  # the model does not say: every mask is fused
+    assert min_label_depth(mk((5.0, 60.0)), 3.0) == 3.0 and min_label_depth(mk((5.0, 60.0)), 0.0) == 0.0
+    with pytest.raises(m.SchemaError, match="valid_depth_m"):
+        decode_as(m.LabelMask, m.LabelMask(**{**mk((5.0, 60.0)).__dict__, "valid_depth_m": np.array([9.0, 2.0])}).encode())

@@ -279,12 +279,14 @@ class ConstantMotion(Trajectory):
 
 
 def publish_descent(bus, traj, world, K, label: int, corrupt_at: int | None = None, t0: float = 0.3,
-                    t1: float = 7.0, label_below: tuple[float, int] | None = None) -> None:
+                    t1: float = 7.0, label_below: tuple[float, int] | None = None,
+                    valid_depth_m: tuple[float, float] | None = (5.0, 60.0)) -> None:
     """Publish a descent on a real bus in real time: IMU batches, 900-column sweeps and a constant
     `label` mask (320x240, intrinsics K) every 0.1 s of [t0, t1). At sweep `corrupt_at`, bad input
     mid-flight: 500 NaN points and an empty sweep before it. `label_below` (height m, label): the
     masks taken below that height (world z, ground at 0) say that label instead, as a segmentation
-    model does out of its training range."""
+    model does out of its training range. `valid_depth_m`: what the masks say their model was
+    trained on (the shipped model's 5-60 m by default)."""
     import time
 
     from shared_schema import messages as m
@@ -305,7 +307,8 @@ def publish_descent(bus, traj, world, K, label: int, corrupt_at: int | None = No
         img = mask
         if label_below is not None and traj.pose(np.array(ts + 0.1))[1][2] < label_below[0]:
             img = np.full_like(mask, label_below[1])
-        pub_mask.put(m.LabelMask.from_labels(img, stamp_ns=end_ns, seq=k, info=info, class_digest="x", model="const"))
+        pub_mask.put(m.LabelMask.from_labels(img, stamp_ns=end_ns, seq=k, info=info, class_digest="x", model="const",
+                                             valid_depth_m=valid_depth_m))
         xyz = sw.xyz
         if k == corrupt_at:
             xyz = xyz.copy()
