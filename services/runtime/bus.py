@@ -87,6 +87,13 @@ class Publisher(Generic[M]):
         self._stats.tick(f"tx:{self.topic.suffix}")
         return len(data)
 
+    def put_encoded(self, data: bytes) -> int:
+        """Publish a message this program encoded elsewhere (e.g. in a worker process of its
+        own) with `Message.encode()` for this topic: no type check, counted like put()."""
+        self._pub.put(data)
+        self._stats.tick(f"tx:{self.topic.suffix}")
+        return len(data)
+
     def undeclare(self) -> None:
         self._pub.undeclare()
 

@@ -2,11 +2,12 @@
 
     lars sim --scenario default --seed 1 [--connect tcp/127.0.0.1:7447] [--mavlink-port 14540]
 
-One process, as a service (`alive/sim`, `health/sim`). Its main thread runs the vehicle's
-physics and MAVLink I/O in real time and samples the IMU from the true motion; two render
-threads ray-cast the camera and the LiDAR (Open3D releases the GIL, so they use the second
-core) and publish when done. Everything onboard sees only `sensors/**` and MAVLink; the truth
-goes to `sim/**`.
+A service (`alive/sim`, `health/sim`). Its main thread runs the vehicle's physics and MAVLink
+I/O in real time and samples the IMU from the true motion; the camera and the LiDAR are
+ray-cast in a render process each (tools/sim/render_worker.py: same world, same seed; the main
+process publishes what they render), so no render holds the main loop's interpreter
+(`render = "thread"` renders on two threads of this process instead). Everything onboard sees
+only `sensors/**` and MAVLink; the truth goes to `sim/**`.
 
 Each step of the main loop:
 1. advance the physics to now (the MAVLink server ticks it at 250 Hz and streams telemetry);
@@ -24,6 +25,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import Field
@@ -38,6 +40,7 @@ from .camera import Camera
 from .imu import Imu
 from .lidar import Lidar
 from .mavlink_vehicle import ServerConfig, SimVehicleServer
+from .render_worker import RenderWorker, WorkerSpec, render_message
 from .scenario import Scenario, ScenarioError, load_scenario
 from .vehicle import GnssNoise, MultirotorSim, WindModel
 from .world import SimWorld
@@ -61,6 +64,11 @@ class SimConfig(ServiceConfig):
     imu_batch_hz: float = Field(50.0, gt=0, le=1000)
     vehicle: VehicleSettings = Field(default_factory=VehicleSettings)
     camera_jpeg: bool = False  # raw rgb8 by default (loopback); jpeg for a slow link
+    # "process": camera and LiDAR each in a render process (the main loop keeps real time);
+    # "thread": on two threads of this process (numpy shading holds the GIL: with the whole
+    # system on 2 cores the main loop then ran at ~6 iterations/s)
+    render: Literal["process", "thread"] = "process"
+    render_start_timeout_s: float = Field(180.0, gt=0)
 
 
 class TruthBuffer:
@@ -159,6 +167,23 @@ def calibration_for(scn: Scenario) -> Calibration:
                        source=f"simulator scenario {scn.name or 'unnamed'}")
 
 
+def ground_height_fn(world: SimWorld):
+    """ground(x, y) -> z (m, map) of the surface a vehicle stands on: the terrain or an object
+    top. Beyond the terrain's edge the ground goes on at the edge's height: a vehicle that flies
+    off the world must not stop the physics (an evaluation flight did: NaN ground at y = 100 m
+    raised on every step and froze the simulator)."""
+    lo_x, lo_y = world.x0 + 1e-6, world.y0 + 1e-6
+    hi_x, hi_y = world.x0 + world.size_m - 1e-6, world.y0 + world.size_m - 1e-6
+
+    def ground(x, y):
+        x, y = min(max(float(x), lo_x), hi_x), min(max(float(y), lo_y), hi_y)
+        z, _ = world.surface_at(x, y)
+        z = float(np.asarray(z).reshape(-1)[0])
+        return z if np.isfinite(z) else float(world.height_at(x, y))
+
+    return ground
+
+
 class SimService(Service):
     name = "sim"
     config_class = SimConfig
@@ -184,10 +209,7 @@ class SimService(Service):
         wind = WindModel(np.asarray(vs.wind_mps, float), vs.gust_std_mps, vs.gust_tau_s, seed=seed + 11)
         world = self.world
 
-        def ground(x, y):
-            z, _ = world.surface_at(x, y)
-            z = float(np.asarray(z).reshape(-1)[0])
-            return z if np.isfinite(z) else float(world.height_at(x, y))
+        ground = ground_height_fn(world)
 
         self.sim = MultirotorSim(ground, gnss=GnssNoise.perfect() if vs.gnss == "perfect" else None, wind=wind,
                                  seed=seed + 7, initial_xy_map_m=(scn.start.x_m, scn.start.y_m),
@@ -221,10 +243,51 @@ class SimService(Service):
         self.lidar_jobs: Latest[_Job] = Latest()
         self.render_ms = {"camera": [], "lidar": []}
         self.seq = {"camera": 0, "lidar": 0}
-        self._threads = [threading.Thread(target=self._render_loop, args=(k,), name=f"render-{k}", daemon=True)
-                         for k in ("camera", "lidar")]
-        for th in self._threads:
-            th.start()
+        self.pubs = {"camera": self.pub_cam, "lidar": self.pub_lidar}
+        self.workers: dict[str, RenderWorker] = {}
+        self._walkers_sent: list[tuple] = []  # forwarded again to a restarted worker
+        self._next_worker_check = 0.0
+        self._threads = []
+        if cfg.render == "process":
+            for k in ("camera", "lidar"):
+                self.workers[k] = self._start_worker(k)
+            for w in self.workers.values():
+                w.wait_ready(cfg.render_start_timeout_s)
+                log.info("%s render process %d ready (world built in %.1f s)", w.spec.kind, w.pid, w.build_s)
+        else:
+            self._threads = [threading.Thread(target=self._render_loop, args=(k,), name=f"render-{k}", daemon=True)
+                             for k in ("camera", "lidar")]
+            for th in self._threads:
+                th.start()
+
+    def _start_worker(self, kind: str) -> RenderWorker:
+        cfg: SimConfig = self.config
+        spec = WorkerSpec(kind, cfg.scenario, cfg.seed, cfg.camera_jpeg, cfg.log_level)
+
+        def on_message(data: bytes, ms: float) -> None:  # the worker's reader thread
+            self.pubs[kind].put_encoded(data)
+            self.render_ms[kind].append(ms)
+            del self.render_ms[kind][:-200]
+
+        def on_error(text: str) -> None:
+            self.stats.drop(f"render_error:{kind}", text)
+
+        w = RenderWorker(spec, on_message, on_error)
+        for args in self._walkers_sent:
+            w.add_walker(*args)
+        return w
+
+    def _check_workers(self, now: float) -> None:
+        """A render process that died is started again (counted); the main loop goes on."""
+        if now < self._next_worker_check:
+            return
+        self._next_worker_check = now + 1.0
+        for k, w in list(self.workers.items()):
+            if not w.alive:
+                log.error("%s render process %s exited; starting a new one", k, w.pid)
+                self.stats.count(f"render_process_restarts:{k}")
+                w.stop(timeout_s=0.5)
+                self.workers[k] = self._start_worker(k)
 
     def sim_time_s(self) -> float:
         return time.monotonic() - self.t_start
@@ -268,8 +331,14 @@ class SimService(Service):
         self._touchdowns()
         for req in self.walker_requests.drain():
             w = self.world.add_walker(req.path_m, req.speed_mps, t_phys + req.start_in_s, req.height_m)
+            args = (np.asarray(req.path_m, float), float(req.speed_mps), w.start_s, float(req.height_m))
+            self._walkers_sent.append(args)
+            for rw in self.workers.values():
+                rw.add_walker(*args)
             log.info("walker %d sent along %s at %.1f m/s from t=%.1f s", w.walker_id,
                      np.round(req.path_m, 1).tolist(), req.speed_mps, w.start_s)
+        if self.workers:
+            self._check_workers(now)
         self.stop_event.wait(timeout_s)
 
     def _imu(self, t_phys: float) -> None:
@@ -293,7 +362,7 @@ class SimService(Service):
     def _camera_job(self, t_s: float) -> None:
         p, q, *_ = self.truthbuf.sample(np.array([t_s]))
         T = poses_map_body(p, q)[0] @ self.T_body_camera
-        self.cam_jobs.put(_Job(self.stamp(t_s), t_s, T))
+        self._submit("camera", _Job(self.stamp(t_s), t_s, T))
 
     def _lidar_job(self, t0_s: float) -> None:
         stamp0 = self.stamp(t0_s)
@@ -301,7 +370,16 @@ class SimService(Service):
         ts = t0_s + (np.asarray(col_ns, np.int64) - stamp0) / 1e9
         p, q, *_ = self.truthbuf.sample(ts)
         T = poses_map_body(p, q) @ self.T_body_lidar
-        self.lidar_jobs.put(_Job(stamp0, t0_s, T))
+        self._submit("lidar", _Job(stamp0, t0_s, T))
+
+    def _submit(self, kind: str, job: _Job) -> None:
+        w = self.workers.get(kind)
+        if w is None:
+            (self.cam_jobs if kind == "camera" else self.lidar_jobs).put(job)
+            return
+        self.seq[kind] += 1
+        if not w.submit(job.stamp_ns, job.sim_t_s, job.poses, self.seq[kind]):
+            self.stats.count(f"{kind}_jobs_unsent")  # the worker is (re)starting
 
     def _render_loop(self, kind: str) -> None:
         jobs = self.cam_jobs if kind == "camera" else self.lidar_jobs
@@ -320,26 +398,10 @@ class SimService(Service):
 
     def _render(self, kind: str, job: _Job) -> None:
         self.seq[kind] += 1
-        # the scene (walkers, noise streams) runs on physics time, as the touchdown verdict
-        # does; the message carries the wall-clock stamp of that moment (see `stamp`)
-        scene_ns = int(round(job.sim_t_s * 1e9))
-        if kind == "camera":
-            fr = self.camera.render(self.world, job.poses, stamp_ns=scene_ns)
-            ci = self.camera.info
-            info = msg.CameraInfo(ci.width, ci.height, np.asarray(ci.K, float), np.asarray(ci.D, float), ci.frame_id)
-            if self.config.camera_jpeg:
-                import cv2
-
-                ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
-                m = msg.CameraImage(job.stamp_ns, self.seq[kind], "jpeg", None, jpg.tobytes(), info)
-            else:
-                m = msg.CameraImage(job.stamp_ns, self.seq[kind], "rgb8", fr.rgb, None, info)
-            self.pub_cam.put(m)
-        else:
-            sw = self.lidar.render(self.world, job.poses, stamp_ns=scene_ns)
-            t_off = np.round(sw.time_offset_s.astype(np.float64) * 1e9).astype(np.int32)
-            self.pub_lidar.put(msg.PointCloud(job.stamp_ns, self.seq[kind], sw.frame_id, sw.xyz_m.astype(np.float32),
-                                              sw.intensity.astype(np.float32), t_off, sw.ring.astype(np.uint16)))
+        sensor = self.camera if kind == "camera" else self.lidar
+        m = render_message(kind, sensor, self.world, job.stamp_ns, job.sim_t_s, job.poses, self.seq[kind],
+                           self.config.camera_jpeg)
+        (self.pub_cam if kind == "camera" else self.pub_lidar).put(m)
 
     def _truth(self) -> None:
         tr = self.sim.truth()
@@ -363,12 +425,18 @@ class SimService(Service):
         for k, v in self.render_ms.items():
             if v:
                 self.stats.counters[f"render_{k}_ms_p50"] = int(np.percentile(v, 50))
+        for k, w in getattr(self, "workers", {}).items():
+            # jobs the render process replaced by a newer one before rendering: it was busy
+            self.stats.counters[f"{k}_jobs_superseded"] = w.superseded
+            self.stats.counters[f"render_pid:{k}"] = int(w.pid or 0)
         return super().publish_health()
 
     def teardown(self) -> None:
         self.stop_event.set()
         for th in getattr(self, "_threads", []):
             th.join(timeout=2.0)
+        for w in getattr(self, "workers", {}).values():
+            w.stop()
         server = getattr(self, "server", None)
         if server is not None:
             server.stop()
