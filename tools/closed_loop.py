@@ -24,7 +24,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -67,7 +67,11 @@ class TrialOptions:
     mission: dict[str, Any] = field(default_factory=dict)  # overrides of the demo mission
     vision: dict[str, Any] = field(default_factory=dict)  # overrides of the vision config tables
     mapping: dict[str, Any] = field(default_factory=dict)
+    sim: dict[str, Any] = field(default_factory=dict)  # other SimConfig keys (render, camera_jpeg)
     print_phases: bool = True
+    # called about every 0.2 s while the trial runs: (seconds since start, the processes by
+    # service name, the last health message per service); tools.soak samples with it
+    on_poll: Callable[[float, dict[str, subprocess.Popen], dict[str, msg.Health]], None] | None = None
     # a person walks into the site: the first time the vehicle is this high (m) above the site
     # in FINAL, the simulator is told to send someone walking straight through the site's true
     # position (from `intruder_lead_m` before it to `intruder_exit_m` past it, once, at
@@ -281,6 +285,7 @@ def write_configs(out: Path, opts: TrialOptions, endpoint: str, mav_port: int) -
                vehicle={"wind_mps": list(opts.wind_mps), "gust_std_mps": opts.gust_std_mps})
     if opts.seed is not None:
         sim["seed"] = opts.seed
+    sim.update(opts.sim)
     vision = dict(common, calibration=str(calib),
                   **{"segmentation": {"intra_op_threads": 1}, "tracker": {"intra_op_threads": 1}})
     for k, v in opts.vision.items():
@@ -355,6 +360,8 @@ def run_trial(out: str | Path, opts: TrialOptions) -> TrialResult:
             final_phase = w.states[-1][1].phase if w.states else None
             if intruder is not None and w.truth:
                 intruder.poll(w, time.monotonic() - t0, float(world.height_at(*w.truth[-1][:2])))
+            if opts.on_poll is not None:
+                opts.on_poll(time.monotonic() - t0, procs, health)
             dead = [n for n, p in procs.items() if p.poll() is not None]
             if dead:
                 outcome = "failed"

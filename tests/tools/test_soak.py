@@ -1,0 +1,54 @@
+"""tools/soak.py's verdict on sampled health and memory (the 10-minute run itself is a
+benchmark, BENCHMARKS.md), and its memory reading on a real process tree."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from tools.soak import POLICY_DROPS, process_tree_rss, rss_bytes, verdict
+
+
+def _s(t, rss, drops=None, rate=10.0):
+    return {"t": t, "rss": rss, "rates": {"vision": {"rx:sensors/camera/image": rate}},
+            "drops": {"mapping": drops or {}}, "counters": {}}
+
+
+def test_verdict_measures_growth_after_warm_up_and_flags_drops_beyond_the_policy():
+    mb = 2**20
+    samples = [_s(0, {"vision": 100 * mb}), _s(30, {"vision": 400 * mb}),  # start-up growth: ignored
+               _s(60, {"vision": 500 * mb}, {"stale_sweep": 3}, 9.0),
+               _s(120, {"vision": 510 * mb}, {"stale_sweep": 9, "lio:points_dropped_range": 500}, 10.0),
+               _s(180, {"vision": 515 * mb}, {"stale_sweep": 12, "lio:points_dropped_range": 900}, 11.0)]
+    v = verdict(samples, warmup_s=60)
+    assert v["memory"]["vision"]["growth"] == pytest.approx(0.03) and v["memory_ok"]
+    assert v["drops"] == {"mapping": {"stale_sweep": 9, "lio:points_dropped_range": 900}} and v["drops_ok"]
+    r = v["rates"]["vision"]["rx:sensors/camera/image"]
+    assert (r["median"], r["min"], r["max"]) == (10.0, 9.0, 11.0) and r["cv"] == pytest.approx(0.082, abs=1e-3)
+    samples[-1]["rss"]["vision"] = 530 * mb  # +6%
+    samples[-1]["drops"]["mapping"]["decode:sensors/lidar/points"] = 2
+    v = verdict(samples, warmup_s=60)
+    assert not v["memory_ok"] and not v["drops_ok"]
+    assert v["drops_beyond_policy"] == {"mapping": {"decode:sensors/lidar/points": 2}}
+    assert "stale_frame" in POLICY_DROPS
+    with pytest.raises(ValueError, match="run longer"):
+        verdict(samples[:3], warmup_s=60)
+
+
+def test_memory_of_a_process_and_its_children():
+    assert rss_bytes(os.getpid()) > 10 * 2**20
+    child = subprocess.Popen([sys.executable, "-c", "import time; b = bytearray(80 * 2**20); time.sleep(30)"])
+    try:
+        import time
+
+        deadline = time.monotonic() + 20
+        while (rss_bytes(child.pid) or 0) < 80 * 2**20 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert process_tree_rss(os.getpid()) >= rss_bytes(os.getpid()) + 80 * 2**20
+    finally:
+        child.kill()
+        child.wait()
+    assert rss_bytes(child.pid) is None and process_tree_rss(child.pid) is None

@@ -1,0 +1,193 @@
+"""Soak: the whole system for N minutes at its steady load (issue 9).
+
+    python -m tools.soak [--minutes 10] [--warmup-s 60] [--scenario default] [--out out/soak] [--render thread]
+
+The router, the simulator, vision, mapping and flight run as processes (tools.closed_loop); the
+vehicle takes off and flies a long search pattern at search altitude for the whole run (no
+candidate is ever big enough), so every service keeps working: the simulator renders, vision
+segments every frame, mapping registers every sweep and searches sites, flight streams
+setpoints. Every `--sample-s` the tool reads each process's resident memory (/proc/PID/status)
+and the last health message of each service.
+
+Verdict, after the warm-up:
+- memory: each process's RSS at the end within 5% of its RSS at the end of the warm-up;
+- drops: none beyond the newest-frame policy (POLICY_DROPS: a frame or sweep replaced by a
+  newer one before it was processed, and the LiDAR points the range filter removes);
+- rates: per service topic, the median and the spread (min, max, coefficient of variation) of
+  the health rates sampled after the warm-up.
+Writes `<out>/soak.json` and prints a markdown summary (BENCHMARKS.md). Exit 0 when memory and
+drops pass, 1 otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("soak")
+
+# drops that are the newest-frame policy or a sensor filter, not lost data
+POLICY_DROPS = ("stale_frame", "stale_sweep", "lio:points_dropped_range", "lio:points_dropped_nonfinite")
+MEMORY_GROWTH_LIMIT = 0.05
+
+# no candidate is ever big enough: the vehicle searches at altitude for the whole run
+# (a 120 m lawnmower with 20 m legs at 1.2 m/s: ~960 m, 13 minutes)
+SOAK_MISSION = {"candidate_min_area_m2": 1e9, "candidate_min_area_px": 10**9, "search_extent_m": 120.0,
+                "search_leg_m": 20.0, "max_xy_speed_m_s": 1.2, "search_timeout_s": 1e6}
+
+
+def rss_bytes(pid: int) -> int | None:
+    """Resident set size of a process (VmRSS), None when it is gone."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def process_tree_rss(pid: int) -> int | None:
+    """RSS of a process and its children (the simulator's render processes), bytes."""
+    own = rss_bytes(pid)
+    if own is None:
+        return None
+    total = own
+    for child in _children(pid):
+        total += rss_bytes(child) or 0
+    return total
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            text = Path(f"/proc/{pid}/task/{tid}/children").read_text().split()
+            out += [int(c) for c in text]
+    except OSError:
+        return out
+    return out
+
+
+@dataclass
+class Sampler:
+    sample_s: float
+    samples: list[dict[str, Any]] = field(default_factory=list)
+    _next: float = 0.0
+
+    def __call__(self, t: float, procs, health) -> None:
+        if t < self._next:
+            return
+        self._next = t + self.sample_s
+        self.samples.append({
+            "t": round(t, 1),
+            "rss": {name: process_tree_rss(p.pid) for name, p in procs.items()},
+            "rates": {name: dict(h.rates_hz) for name, h in health.items()},
+            "drops": {name: dict(h.drops) for name, h in health.items()},
+            "counters": {name: dict(h.counters) for name, h in health.items()},
+        })
+
+
+def verdict(samples: list[dict[str, Any]], warmup_s: float) -> dict[str, Any]:
+    """Memory growth, drops beyond the policy and rate statistics after `warmup_s`."""
+    after = [s for s in samples if s["t"] >= warmup_s]
+    if len(after) < 2:
+        raise ValueError(f"{len(after)} samples after the {warmup_s} s warm-up: run longer")
+    first, last = after[0], after[-1]
+    memory = {}
+    for name, r0 in first["rss"].items():
+        r1 = last["rss"].get(name)
+        if r0 and r1:
+            memory[name] = {"start_mb": round(r0 / 2**20, 1), "end_mb": round(r1 / 2**20, 1),
+                            "growth": round(r1 / r0 - 1.0, 4)}
+    drops: dict[str, dict[str, int]] = {}
+    for name, d1 in last["drops"].items():
+        d0 = first["drops"].get(name, {})
+        grown = {k: v - d0.get(k, 0) for k, v in d1.items() if v - d0.get(k, 0) > 0}
+        if grown:
+            drops[name] = grown
+    bad_drops = {n: {k: v for k, v in d.items() if k not in POLICY_DROPS} for n, d in drops.items()}
+    bad_drops = {n: d for n, d in bad_drops.items() if d}
+    rates: dict[str, dict[str, dict[str, float]]] = {}
+    for name in last["rates"]:
+        topics = sorted({k for s in after for k in s["rates"].get(name, {})})
+        for topic in topics:
+            v = np.array([s["rates"].get(name, {}).get(topic, np.nan) for s in after], float)
+            v = v[np.isfinite(v)]
+            if v.size == 0 or not np.any(v > 0):
+                continue
+            rates.setdefault(name, {})[topic] = {
+                "median": round(float(np.median(v)), 2), "min": round(float(v.min()), 2),
+                "max": round(float(v.max()), 2), "cv": round(float(v.std() / max(v.mean(), 1e-9)), 3)}
+    mem_ok = all(m["growth"] < MEMORY_GROWTH_LIMIT for m in memory.values())
+    return {"warmup_s": warmup_s, "window_s": round(last["t"] - first["t"], 1), "memory": memory,
+            "memory_ok": mem_ok, "drops": drops, "drops_beyond_policy": bad_drops, "drops_ok": not bad_drops,
+            "rates": rates}
+
+
+def markdown(v: dict[str, Any]) -> str:
+    lines = [f"Window: {v['window_s']} s after a {v['warmup_s']:.0f} s warm-up.", "",
+             "| process | RSS after warm-up MB | RSS at end MB | growth |", "|---|---|---|---|"]
+    for name, m in v["memory"].items():
+        lines.append(f"| {name} | {m['start_mb']} | {m['end_mb']} | {100 * m['growth']:+.1f}% |")
+    lines += ["", "| service | topic | median Hz | min | max | CV |", "|---|---|---|---|---|---|"]
+    for name, topics in v["rates"].items():
+        for topic, r in topics.items():
+            lines.append(f"| {name} | {topic} | {r['median']} | {r['min']} | {r['max']} | {r['cv']} |")
+    lines += ["", f"Drops in the window: {json.dumps(v['drops'])}",
+              f"Beyond the newest-frame policy: {json.dumps(v['drops_beyond_policy']) or 'none'}",
+              f"Memory {'PASS' if v['memory_ok'] else 'FAIL'} (< {100 * MEMORY_GROWTH_LIMIT:.0f}% growth), "
+              f"drops {'PASS' if v['drops_ok'] else 'FAIL'}"]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from tools.closed_loop import TrialOptions, run_trial
+
+    p = argparse.ArgumentParser(prog="python -m tools.soak", description=__doc__.splitlines()[0])
+    p.add_argument("--minutes", type=float, default=10.0)
+    p.add_argument("--warmup-s", type=float, default=60.0)
+    p.add_argument("--sample-s", type=float, default=5.0)
+    p.add_argument("--scenario", default="default")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--out", default="out/soak")
+    p.add_argument("--render", choices=("process", "thread"), default="process",
+                   help="the simulator's camera/LiDAR rendering (SimConfig.render)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s soak %(levelname)s %(message)s")
+    out = Path(args.out)
+    sampler = Sampler(args.sample_s)
+    t0 = time.time()
+    res = run_trial(out / "run", TrialOptions(scenario=args.scenario, seed=args.seed, mission=SOAK_MISSION,
+                                             timeout_s=args.warmup_s + 60 * args.minutes, print_phases=True,
+                                             sim={"render": args.render}, on_poll=sampler))
+    phases = [ph for _, ph, _ in res.phases]
+    if res.outcome != "timeout" or "SEARCH" not in phases:
+        log.error("the soak flight did not stay up searching: %s, phases %s", res.outcome, phases)
+        v = None
+    else:
+        v = verdict(sampler.samples, args.warmup_s)
+    report = {"command": " ".join(["python -m tools.soak", *(argv if argv is not None else sys.argv[1:])]),
+              "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t0)), "machine": platform.processor()
+              or platform.machine(), "cpus": os.cpu_count(), "outcome": res.outcome, "phases": res.phases,
+              "verdict": v, "samples": sampler.samples}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "soak.json").write_text(json.dumps(report, indent=1))
+    if v is None:
+        return 1
+    sys.stdout.write(markdown(v) + "\n")
+    return 0 if v["memory_ok"] and v["drops_ok"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
