@@ -1,6 +1,6 @@
 """Soak: the whole system for N minutes at its steady load (issue 9).
 
-    python -m tools.soak [--minutes 10] [--warmup-s 60] [--scenario default] [--out out/soak] [--render thread]
+    python -m tools.soak [--minutes 10] [--warmup-s 120] [--scenario default] [--out out/soak] [--render process]
 
 The router, the simulator, vision, mapping and flight run as processes (tools.closed_loop); the
 vehicle takes off and flies a long search pattern at search altitude for the whole run (no
@@ -40,11 +40,12 @@ log = logging.getLogger("soak")
 POLICY_DROPS = ("stale_frame", "stale_sweep", "lio:points_dropped_range", "lio:points_dropped_nonfinite")
 MEMORY_GROWTH_LIMIT = 0.05
 
-# no candidate is ever big enough: the vehicle searches at altitude for the whole run
-# (a 120 m lawnmower with 20 m legs at 1.2 m/s: ~960 m, 13 minutes)
-SOAK_MISSION = {"candidate_min_area_m2": 1e9, "candidate_min_area_px": 10**9, "search_extent_m": 120.0,
-                "search_leg_m": 20.0, "max_xy_speed_m_s": 1.2, "search_timeout_s": 1e6}
-
+# no candidate is ever big enough: the vehicle flies a small, slow search pattern at search
+# altitude for the whole run (a 20 m lawnmower with 5 m legs at 0.15 m/s: ~120 m, 13 minutes),
+# over ground the sensors saw in the warm-up, so the map stops growing and what grows is a leak
+# (a 120 m pattern grew mapping's RSS by 80% over new ground: the map, bounded by max_voxels)
+SOAK_MISSION = {"candidate_min_area_m2": 1e9, "candidate_min_area_px": 10**9, "search_extent_m": 20.0,
+                "search_leg_m": 5.0, "max_xy_speed_m_s": 0.15, "search_timeout_s": 1e6}
 
 def rss_bytes(pid: int) -> int | None:
     """Resident set size of a process (VmRSS), None when it is gone."""
@@ -156,12 +157,12 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m tools.soak", description=__doc__.splitlines()[0])
     p.add_argument("--minutes", type=float, default=10.0)
-    p.add_argument("--warmup-s", type=float, default=60.0)
+    p.add_argument("--warmup-s", type=float, default=120.0)
     p.add_argument("--sample-s", type=float, default=5.0)
     p.add_argument("--scenario", default="default")
     p.add_argument("--seed", type=int)
     p.add_argument("--out", default="out/soak")
-    p.add_argument("--render", choices=("process", "thread"), default="process",
+    p.add_argument("--render", choices=("thread", "process"), default="thread",
                    help="the simulator's camera/LiDAR rendering (SimConfig.render)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s soak %(levelname)s %(message)s")

@@ -4,9 +4,9 @@
 
 A service (`alive/sim`, `health/sim`). Its main thread runs the vehicle's physics and MAVLink
 I/O in real time and samples the IMU from the true motion; the camera and the LiDAR are
-ray-cast in a render process each (tools/sim/render_worker.py: same world, same seed; the main
-process publishes what they render), so no render holds the main loop's interpreter
-(`render = "thread"` renders on two threads of this process instead). Everything onboard sees
+ray-cast on two render threads (Open3D releases the GIL during casts), or, with
+`render = "process"`, in a render process each (tools/sim/render_worker.py: same world, same
+seed; the main process publishes what they render), for a machine with cores to spare. Everything onboard sees
 only `sensors/**` and MAVLink; the truth goes to `sim/**`.
 
 Each step of the main loop:
@@ -64,10 +64,12 @@ class SimConfig(ServiceConfig):
     imu_batch_hz: float = Field(50.0, gt=0, le=1000)
     vehicle: VehicleSettings = Field(default_factory=VehicleSettings)
     camera_jpeg: bool = False  # raw rgb8 by default (loopback); jpeg for a slow link
-    # "process": camera and LiDAR each in a render process (the main loop keeps real time);
-    # "thread": on two threads of this process (numpy shading holds the GIL: with the whole
-    # system on 2 cores the main loop then ran at ~6 iterations/s)
-    render: Literal["process", "thread"] = "process"
+    # "thread": camera and LiDAR on two threads of this process; "process": each in a render
+    # process of its own (tools/sim/render_worker.py), for machines with cores to spare. On the
+    # 2-core machine with the whole system running, processes gained nothing (camera 8.5 Hz
+    # either way) and cost mapping CPU (odometry 6 Hz instead of 9.5) and 900 MB (three worlds);
+    # tools.soak, BENCHMARKS.md
+    render: Literal["process", "thread"] = "thread"
     render_start_timeout_s: float = Field(180.0, gt=0)
 
 
@@ -452,6 +454,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mavlink-port", type=int, default=None, help="UDP port MAVSDK listens on (default 14540)")
     p.add_argument("--wind", type=float, nargs=3, metavar=("E", "N", "U"), help="mean wind, m/s, map frame")
     p.add_argument("--gust", type=float, help="gust std, m/s")
+    p.add_argument("--render", choices=("thread", "process"), help="camera/LiDAR rendering (default: the config's)")
     p.add_argument("--write-calibration", metavar="FILE", help="write the vehicle's true extrinsics as a calibration file and exit")
     args = p.parse_args(argv)
     data: dict = {}
@@ -476,6 +479,8 @@ def main(argv: list[str] | None = None) -> int:
         data.setdefault("vehicle", {})["wind_mps"] = args.wind
     if args.gust is not None:
         data.setdefault("vehicle", {})["gust_std_mps"] = args.gust
+    if args.render:
+        data["render"] = args.render
     try:
         cfg = parse_config(data, SimConfig, args.config or "<flags>")
         if args.write_calibration:

@@ -53,7 +53,8 @@ def test_sim_process_publishes_sensors_in_real_time(tmp_path, client_settings, r
         bus.subscribe_raw(keys.health("sim"), msg.Health, health.append)
         watcher = LivelinessWatcher(s, keys)
         proc = subprocess.Popen([sys.executable, "-m", "services.runtime.cli", "sim", "--scenario", "default", "--seed", "3",
-                                 "--vehicle-id", "simt", "--connect", router_endpoint, "--mavlink-port", str(free_port())],
+                                 "--vehicle-id", "simt", "--connect", router_endpoint, "--mavlink-port", str(free_port()),
+                                 "--render", "process"],
                                 env=subprocess_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         try:
             assert watcher.wait_for("sim", True, timeout_s=60), "sim never came up"
