@@ -463,7 +463,7 @@ def test_approach_clips_speed_and_does_not_descend_when_far():
     r = Rig(cfg, pos=np.array([0.0, 0.0, 20.0]), armed=True, in_air=True)
     r.alive("vision", "mapping")
     r.tick()
-    r.send(candidates(r.t, [candidate(1, PAVED, 50.0)]))
+    r.send(candidates(r.t, [candidate(1, PAVED, 50.0, offset_m=np.array([30.0, -40.0]))]))  # 50 m off
     r.send(M.Tick(r.t))
     r.send(M.Track(r.t, "TRACKING", np.array([30.0, -40.0]), request_id=r.mission._request_id))
     v = vel_cmds(r.send(M.Tick(r.t)))[-1].v_map
