@@ -211,6 +211,102 @@ def load_checkpoint_model(ckpt_path: str | Path) -> tuple[FastSCNN, dict[str, An
     return net.eval(), state
 
 
+def load_onnx_weights(
+    net: FastSCNN, onnx_path: str | Path, calibration: Sequence[torch.Tensor] = ()
+) -> dict[str, str]:
+    """Load an exported model's weights into ``net`` so training can go on from it.
+
+    The exporter folds each batch norm into the convolution before it (the ONNX file holds
+    ``<conv>.weight`` and ``<conv>.weight_bias``), so the batch norms are unfolded again: with
+    per-channel mean m and standard deviation s of the folded convolution's output y (measured
+    on ``calibration``, normalised float batches), the norm gets running statistics (m, s^2),
+    weight s and bias m + b, which gives y + b both in eval mode and, for batches like the
+    calibration ones, in training mode. Without calibration batches m = 0 and s = 1 (exact in
+    eval mode only). Returns the file's metadata (model_version, training_data, ...).
+    """
+    import onnx
+    from onnx import numpy_helper
+
+    model = onnx.load(str(onnx_path))
+    meta = {p.key: p.value for p in model.metadata_props}
+    if meta.get("architecture") not in (None, "fast_scnn"):
+        raise ValueError(f"{onnx_path}: architecture {meta.get('architecture')!r} is not fast_scnn")
+    if meta.get("class_table_digest") not in (None, class_table_digest()):
+        raise ValueError(
+            f"{onnx_path}: class table digest {meta.get('class_table_digest')} differs from "
+            f"shared_schema's {class_table_digest()}"
+        )
+    init = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+    modules = dict(net.named_modules())
+    folded: list[tuple[nn.Conv2d, nn.BatchNorm2d, torch.Tensor]] = []
+    with torch.no_grad():
+        for name, mod in modules.items():
+            if not isinstance(mod, nn.Conv2d):
+                continue
+            key = f"net.{name}.weight"
+            if key not in init:
+                raise ValueError(f"{onnx_path}: no weights for layer {name!r}; not this architecture")
+            w = torch.from_numpy(init[key].copy())
+            if w.shape != mod.weight.shape:
+                raise ValueError(f"{onnx_path}: {name} weight {tuple(w.shape)} != {tuple(mod.weight.shape)}")
+            mod.weight.copy_(w)
+            parent, _, idx = name.rpartition(".")
+            bn = modules.get(f"{parent}.{int(idx) + 1}") if idx.isdigit() else None
+            # the exporter's optimiser drops all-zero biases: a missing one is zero
+            zeros = torch.zeros(mod.out_channels)
+            if isinstance(bn, nn.BatchNorm2d):
+                bias = init.get(f"{key}_bias")
+                folded.append((mod, bn, zeros if bias is None else torch.from_numpy(bias.copy())))
+            elif mod.bias is not None:
+                bias = init.get(f"net.{name}.bias")
+                mod.bias.copy_(zeros if bias is None else torch.from_numpy(bias.copy()))
+        for _, bn, b in folded:
+            bn.running_mean.zero_()
+            bn.running_var.fill_(1.0 - bn.eps)
+            bn.weight.fill_(1.0)
+            bn.bias.copy_(b)
+        if calibration:
+            _calibrate_unfolded(net, folded, calibration)
+    return meta
+
+
+def _calibrate_unfolded(
+    net: nn.Module, folded: list[tuple[nn.Conv2d, nn.BatchNorm2d, torch.Tensor]], batches: Sequence[torch.Tensor]
+) -> None:
+    """Per-channel output statistics of each folded conv (eval mode), written into its norm."""
+    sums: dict[int, list[torch.Tensor]] = {}
+
+    def hook(i):
+        def fn(_m, _inp, out):
+            y = out.detach().double()
+            dims = (0, 2, 3)
+            acc = sums.setdefault(i, [torch.zeros(out.shape[1], dtype=torch.float64)] * 2 + [0])
+            acc[0] = acc[0] + y.sum(dims)
+            acc[1] = acc[1] + (y * y).sum(dims)
+            acc[2] += y.numel() // y.shape[1]
+
+        return fn
+
+    handles = [conv.register_forward_hook(hook(i)) for i, (conv, _, _) in enumerate(folded)]
+    was_training = net.training
+    net.eval()
+    try:
+        for x in batches:
+            net(x)
+    finally:
+        for h in handles:
+            h.remove()
+        net.train(was_training)
+    for i, (_conv, bn, b) in enumerate(folded):
+        s1, s2, n = sums[i]
+        mean = s1 / n
+        var = (s2 / n - mean * mean).clamp_min(1e-8)
+        bn.running_mean.copy_(mean.float())
+        bn.running_var.copy_((var - bn.eps).clamp_min(1e-8).float())
+        bn.weight.copy_(torch.sqrt(bn.running_var + bn.eps))
+        bn.bias.copy_((mean.float() + b))
+
+
 def _metrics_summary(m: dict[str, Any] | None) -> dict[str, Any]:
     if not m:
         return {}

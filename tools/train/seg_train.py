@@ -78,6 +78,9 @@ class DataConfig:
     type: str = "sim"  # "sim" (images/, labels/, meta.json) or "colour" (RGB masks + class_dict)
     root: str = ""
     val_root: str = ""  # separate validation folder of the same layout; else split root
+    # more folders of the same layout whose images all go to training (never to validation,
+    # so the validation split stays that of root): e.g. the simulator's "clutter" worlds
+    extra_roots: list[str] = field(default_factory=list)
     val_fraction: float = 0.1
     images_dir: str = "images"  # colour layout only (relative to root)
     masks_dir: str = "masks"  # colour layout only
@@ -124,10 +127,22 @@ class TrainConfig:
     val_every_epochs: int = 1
     checkpoint_every_iters: int = 0  # > 0 also saves last.pt inside an epoch
     progress: bool = True
+    # "none" | "inverse_sqrt": class c's loss weight is sqrt(median frequency / frequency of c)
+    # over the training labels, capped at class_weight_max (rare classes such as people and
+    # obstacles are a few thousandths of the pixels and are otherwise not learnt at all)
+    class_weights: str = "none"
+    class_weight_max: float = 10.0
+    # start from these weights (a seg_train checkpoint .pt, or an exported .onnx model, whose
+    # folded batch norms are unfolded) with a fresh optimiser and schedule: fine-tuning
+    init_from: str = ""
 
     def __post_init__(self) -> None:
         if self.schedule not in ("poly", "cosine", "constant"):
             raise ValueError(f"schedule must be poly, cosine or constant, got {self.schedule!r}")
+        if self.class_weights not in ("none", "inverse_sqrt"):
+            raise ValueError(f"class_weights must be none or inverse_sqrt, got {self.class_weights!r}")
+        if self.class_weight_max < 1.0:
+            raise ValueError(f"class_weight_max must be >= 1, got {self.class_weight_max}")
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
             raise ValueError("epochs and batch_size must be >= 1 and lr > 0")
 
@@ -239,6 +254,13 @@ def build_datasets(
             world = dict(zip(pairs, groups, strict=True))
             if not {world[p] for p in val_pairs} & {world[p] for p in train_pairs}:
                 split = "by world (scenario:seed)"
+    extra: dict[str, int] = {}
+    for extra_root in d.extra_roots:
+        more, _ = pairs_of(Path(extra_root))
+        if not more:
+            raise ConfigError(f"[data] extra_roots: {extra_root} holds no image/label pairs")
+        train_pairs = [*train_pairs, *more]
+        extra[str(extra_root)] = len(more)
     hw = tuple(cfg.model.input_size_hw)
     common = dict(
         decoder=decoder,
@@ -256,6 +278,7 @@ def build_datasets(
         "val_root": d.val_root or None,
         "num_train": len(train_pairs),
         "num_val": len(val_pairs),
+        "extra_roots": extra or None,
         "void_as_ignore": d.void_as_ignore,
         "split": split,
         "meta": ds.summarize_meta(meta),
@@ -282,6 +305,58 @@ class EpochSampler(Sampler[int]):
 
 
 # --------------------------------------------------------------------------- metrics
+
+
+def class_pixel_counts(dataset: ds.SegmentationDataset) -> np.ndarray:
+    """Labelled pixels per class over the dataset's (decoded, unaugmented) labels."""
+    counts = np.zeros(NUM_CLASSES, np.int64)
+    for i in range(len(dataset)):
+        _, label = dataset.load(i)
+        counts += np.bincount(label[label < NUM_CLASSES].ravel(), minlength=NUM_CLASSES)[:NUM_CLASSES]
+    return counts
+
+
+def class_weights_from_counts(counts: np.ndarray, mode: str, cap: float) -> np.ndarray | None:
+    """Loss weight per class (None for "none"); classes without pixels get weight 0 (no targets)."""
+    if mode == "none":
+        return None
+    counts = np.asarray(counts, np.float64)
+    present = counts > 0
+    if not present.any():
+        raise ConfigError("class_weights: the training labels hold no class pixels")
+    freq = counts / counts.sum()
+    w = np.zeros_like(freq)
+    w[present] = np.sqrt(np.median(freq[present]) / freq[present])
+    w[present] = np.clip(w[present] / w[present].min(), 1.0, cap)
+    return w
+
+
+def init_weights(model: FastSCNN, path: str, calibration_ds: ds.SegmentationDataset) -> dict[str, Any]:
+    """Load ``train.init_from`` into the model; returns what the model card records of it."""
+    src = Path(path)
+    if not src.is_file():
+        raise ConfigError(f"train.init_from: {src} not found")
+    if src.suffix == ".onnx":
+        from tools.train.export import load_onnx_weights
+
+        n = min(len(calibration_ds), 32)
+        xs = torch.stack([calibration_ds[i][0] for i in range(n)])
+        meta = load_onnx_weights(model, src, [xs[i : i + 8] for i in range(0, n, 8)])
+        data = json.loads(meta.get("training_data", "{}") or "{}")
+        return {
+            "path": str(src),
+            "model_version": meta.get("model_version"),
+            "iterations": data.get("iterations"),
+            "train_time_s": data.get("train_time_s"),
+        }
+    state = torch.load(src, map_location="cpu", weights_only=False)
+    model.load_state_dict(state["model"] if "model" in state else state)
+    return {
+        "path": str(src),
+        "model_version": (state.get("config") or {}).get("model", {}).get("version"),
+        "iterations": state.get("iteration"),
+        "train_time_s": state.get("train_time_s"),
+    }
 
 
 def confusion_matrix(
@@ -390,6 +465,16 @@ def write_model_card(out_dir: Path, card: dict[str, Any]) -> None:
         f"{card['machine'].get('torch_threads')} torch threads, torch {card['machine'].get('torch')}",
         f"- Finished: {card['finished_at']}, git {card.get('git_commit')}",
         f"- ONNX: {card.get('onnx') or 'not exported'}",
+    ]
+    init = card.get("initialised_from")
+    if init:
+        lines.append(
+            f"- Initialised from: `{init.get('path')}` ({init.get('model_version')}, "
+            f"{init.get('iterations')} iterations, {init.get('train_time_s')} s of earlier training)"
+        )
+    if card["data"].get("class_weights"):
+        lines.append(f"- Class weights ({card['config']['train']['class_weights']}): {card['data']['class_weights']}")
+    lines += [
         "",
         "## Validation metrics"
         + (f" (epoch {card.get('best_epoch')})" if card.get("best_epoch") is not None else ""),
@@ -461,7 +546,21 @@ def train(
     opt = torch.optim.SGD(
         model.parameters(), lr=tc.lr, momentum=tc.momentum, weight_decay=tc.weight_decay, nesterov=tc.nesterov
     )
-    criterion = nn.CrossEntropyLoss(ignore_index=ds.IGNORE_INDEX)
+    weights = None
+    if tc.class_weights != "none":
+        counts = class_pixel_counts(train_ds)
+        weights = class_weights_from_counts(counts, tc.class_weights, tc.class_weight_max)
+        data_summary["class_pixels"] = {n: int(c) for n, c in zip(CLASS_NAMES, counts, strict=True)}
+        data_summary["class_weights"] = {n: round(float(w), 3) for n, w in zip(CLASS_NAMES, weights, strict=True)}
+        logger.info("class weights (%s): %s", tc.class_weights, data_summary["class_weights"])
+    criterion = nn.CrossEntropyLoss(
+        weight=None if weights is None else torch.tensor(weights, dtype=torch.float32),
+        ignore_index=ds.IGNORE_INDEX,
+    )
+    init_info = None
+    if tc.init_from and resume is None:
+        init_info = init_weights(model, tc.init_from, train_ds)
+        logger.info("initialised from %s (%s)", tc.init_from, init_info.get("model_version"))
     it, epoch, pos, best_miou, best_epoch, best_metrics, elapsed_before = 0, 0, 0, -1.0, None, None, 0.0
     loss_history: list[float] = []
     if resume is not None:
@@ -472,6 +571,7 @@ def train(
         best_miou, best_epoch, best_metrics = state["best_miou"], state["best_epoch"], state["best_metrics"]
         elapsed_before = state.get("train_time_s", 0.0)
         loss_history = state.get("loss_history", [])
+        init_info = state.get("initialised_from")
         logger.info("resumed %s at iteration %d (epoch %d, batch %d)", resume, it, epoch, pos)
     logger.info(
         "Fast-SCNN %d params; %d train / %d val images; %d iters (%d per epoch), batch %d",
@@ -498,6 +598,7 @@ def train(
             loss_history=loss_history,
             last_metrics=last_metrics,
             data=data_summary,
+            initialised_from=init_info,
         )
 
     from tqdm import tqdm
@@ -575,6 +676,7 @@ def train(
         "first_train_loss": float(np.mean(loss_history[:10])) if loss_history else None,
         "metrics": best_metrics,
         "best_epoch": best_epoch,
+        "initialised_from": init_info,
         "machine": machine_info(),
         "git_commit": git_commit(),
         "finished_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),

@@ -94,3 +94,45 @@ def test_uint8_labels_graph_matches_torch_and_carries_contract(tmp_path):
     assert parsed.training_data == {"num_train": 3}
     assert int(meta["opset"]) == 18 and int(meta["parameters"]) > 1_000_000
     json.loads(meta["metrics"])  # valid JSON
+
+
+def test_onnx_weights_load_back_into_torch_for_fine_tuning(tmp_path):
+    """The exporter folds batch norms into convs; load_onnx_weights unfolds them so training can go on."""
+    from tools.train.export import load_onnx_weights
+
+    hw = (64, 96)
+    src = _random_net(3)
+    path = tmp_path / "m.onnx"
+    export_onnx(src, path, hw, input_format="float32_nchw_normalized", output="logits", model_version="src-1")
+    gen = torch.Generator().manual_seed(4)
+    calib = [torch.randn(4, 3, *hw, generator=gen) for _ in range(2)]
+    dst = FastSCNN()
+    meta = load_onnx_weights(dst, path, calib)
+    assert meta["model_version"] == "src-1"
+    x = torch.randn(2, 3, *hw, generator=gen)
+    with torch.no_grad():
+        want = src(x)
+        got_eval = dst.eval()(x)
+        dst.train()
+        for m in dst.modules():  # training-mode batch norm without dropout noise
+            if isinstance(m, torch.nn.Dropout):
+                m.p = 0.0
+        got_train = dst(torch.cat(calib))
+        want_train = src(torch.cat(calib))
+    err = float((got_eval - want).abs().max())
+    assert err < 1e-3 * float(want.abs().max()), f"eval-mode logits differ by {err}"
+    # in training mode the norms use batch statistics; on the calibration batch they match
+    rel = float((got_train - want_train).abs().mean() / want_train.abs().mean())
+    assert rel < 0.05, f"training-mode logits differ by {rel:.3f} of their mean magnitude"
+    agree = float((got_train.argmax(1) == want_train.argmax(1)).float().mean())
+    assert agree > 0.95, f"training-mode labels agree on {agree:.2%} of pixels"
+
+
+def test_onnx_weights_refuse_another_class_table(tmp_path):
+    from tools.train.export import load_onnx_weights, write_metadata
+
+    path = tmp_path / "m.onnx"
+    export_onnx(_random_net(), path, (64, 96))
+    write_metadata(path, {"class_table_digest": "0000000000000000"})
+    with pytest.raises(ValueError, match="class table digest"):
+        load_onnx_weights(FastSCNN(), path)

@@ -152,3 +152,63 @@ def test_iou_from_confusion():
     assert m["iou"]["paved"] == pytest.approx(6 / 8) and m["iou"]["grass"] == pytest.approx(4 / 6)
     assert m["iou"]["water"] is None
     assert m["miou"] == pytest.approx((6 / 8 + 4 / 6) / 2) and m["pixel_accuracy"] == pytest.approx(10 / 12)
+
+
+def test_class_weights_favour_rare_classes_and_are_capped():
+    counts = np.zeros(len(seg_train.CLASS_NAMES), np.int64)
+    counts[1], counts[3], counts[9] = 10_000, 1_000_000, 10  # paved, grass, person
+    assert seg_train.class_weights_from_counts(counts, "none", 10.0) is None
+    w = seg_train.class_weights_from_counts(counts, "inverse_sqrt", 10.0)
+    assert w[3] == pytest.approx(1.0), "the commonest class weighs 1"
+    assert w[1] == pytest.approx(10.0), f"paved at 1/100 of grass weighs sqrt(100) = 10, got {w[1]}"
+    assert w[9] == pytest.approx(10.0), f"person capped at 10, got {w[9]}"
+    assert w[0] == 0.0 and w[5] == 0.0, "absent classes get no weight"
+    with pytest.raises(seg_train.ConfigError):
+        seg_train.class_weights_from_counts(np.zeros_like(counts), "inverse_sqrt", 10.0)
+
+
+def test_fine_tuning_starts_from_an_exported_model(tmp_path, tiny_data):
+    """init_from an ONNX file: after one tiny step the model labels like the source, not like a fresh net."""
+    import onnxruntime as ort
+
+    from tools.train.datasets import read_rgb
+
+    cfg = _config(tmp_path, tiny_data, onnx=True)
+    src = tmp_path / "src"
+    assert seg_train.main([str(cfg), "--out", str(src), "--max-iters", "30", "--log-level", "WARNING"]) == 0
+    ft = tmp_path / "ft"
+    args = [str(cfg), "--out", str(ft), "--max-iters", "1", "--log-level", "WARNING"]
+    args += ["--set", f'train.init_from="{src / "model.onnx"}"', "--set", 'train.class_weights="inverse_sqrt"']
+    args += ["--set", "train.lr=0.00001", "--set", "train.seed=5"]
+    assert seg_train.main(args) == 0
+    card = json.loads((ft / "model_card.json").read_text())
+    assert card["initialised_from"]["iterations"] == 30, card["initialised_from"]
+    assert set(card["data"]["class_weights"]) == set(seg_train.CLASS_NAMES)
+    fresh = tmp_path / "fresh"
+    args = [str(cfg), "--out", str(fresh), "--max-iters", "1", "--log-level", "WARNING", "--set", "train.seed=5"]
+    assert seg_train.main(args) == 0
+
+    def labels(run):
+        sess = ort.InferenceSession(str(run / "model.onnx"), providers=["CPUExecutionProvider"])
+        imgs = sorted((tiny_data / "images").glob("*.png"))[:4]
+        return np.stack([sess.run(None, {"image": read_rgb(p)[None]})[0][0] for p in imgs])
+
+    want = labels(src)
+    same, other = float((labels(ft) == want).mean()), float((labels(fresh) == want).mean())
+    # one step moves the batch-norm running statistics a tenth towards an augmented batch, and
+    # a 30-iteration source has small margins: most, not all, labels survive it
+    assert same > 0.75 and other < same - 0.3, (
+        f"pixels labelled as the source model: fine-tuned {same:.2%}, fresh net {other:.2%}"
+    )
+
+
+def test_extra_roots_add_training_images_only(tmp_path, tiny_data):
+    extra = write_synthetic_sim_dataset(tmp_path / "extra", 6, (64, 96), seed=3)
+    cfg = seg_train.load_config(_config(tmp_path, tiny_data), [f'data.extra_roots=["{extra}"]'])
+    train_ds, val_ds, summary = seg_train.build_datasets(cfg)
+    base_train, base_val, _ = seg_train.build_datasets(seg_train.load_config(_config(tmp_path, tiny_data)))
+    assert len(train_ds) == len(base_train) + 6 and summary["extra_roots"] == {str(extra): 6}
+    assert [p for p, _ in val_ds.pairs] == [p for p, _ in base_val.pairs], "validation split changed"
+    bad = seg_train.load_config(_config(tmp_path, tiny_data), [f'data.extra_roots=["{tmp_path / "none"}"]'])
+    with pytest.raises((seg_train.ConfigError, ValueError, FileNotFoundError)):
+        seg_train.build_datasets(bad)
