@@ -41,6 +41,15 @@ class WorkerSpec:
     log_level: str = "INFO"
 
 
+def _send(conn, item: tuple) -> bool:
+    """Send on a pipe end; False when the other side is gone (broken pipe, closed)."""
+    try:
+        conn.send(item)
+        return True
+    except (OSError, EOFError, ValueError):
+        return False
+
+
 class RenderWorker:
     """One sensor's render process, seen from the simulator's main process.
 
@@ -86,10 +95,6 @@ class RenderWorker:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"{self.spec.kind} render worker not ready after {timeout_s:.0f} s")
 
-    @property
-    def ready(self) -> bool:
-        return self._ready.is_set()
-
     def submit(self, stamp_ns: int, sim_t_s: float, poses: np.ndarray, seq: int) -> bool:
         """Send a job; False (nothing sent) before the worker is ready or after it died: a job
         sent while it still builds its world would sit in the pipe and block the sender."""
@@ -113,12 +118,8 @@ class RenderWorker:
     def _send(self, item: tuple) -> bool:
         if not self._proc.is_alive():
             return False
-        try:
-            with self._send_lock:
-                self._conn.send(item)
-            return True
-        except (OSError, EOFError, ValueError):  # the worker went away (BrokenPipe, closed)
-            return False
+        with self._send_lock:
+            return _send(self._conn, item)
 
     def _read(self) -> None:
         while True:
@@ -201,18 +202,11 @@ class _Renderer:
                 data = self._render(stamp_ns, sim_t_s, poses, seq)
             except Exception as e:  # a failed render is a dropped frame, not a dead sensor
                 log.exception("%s render failed", self.spec.kind)
-                if not self._send(conn, ("error", f"render: {e!r}")):
+                if not _send(conn, ("error", f"render: {e!r}")):
                     return
                 continue
-            if not self._send(conn, ("msg", data, (time.perf_counter() - t0) * 1e3, superseded)):
+            if not _send(conn, ("msg", data, (time.perf_counter() - t0) * 1e3, superseded)):
                 return
-
-    def _send(self, conn, item) -> bool:
-        try:
-            conn.send(item)
-            return True
-        except (OSError, EOFError, ValueError):  # the parent is gone
-            return False
 
     def _receive(self, conn) -> None:
         while True:
