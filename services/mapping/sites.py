@@ -736,8 +736,12 @@ def _target_centres(xy: np.ndarray, radius_m: float, spacing_m: float) -> np.nda
 def relaxed_for_target(cfg: SiteSearchConfig, factor: float) -> SiteSearchConfig:
     """The thresholds a site already chosen is re-tested against: the noise-driven ones
     (roughness, bumps, slope, plane inlier band and ratio, tipping torque) widened by `factor`
-    (hysteresis, so a site that passed does not flicker out as more noisy points arrive), and the
-    edge distance less the margin; obstacle clearance and point density are kept as they are."""
+    (hysteresis, so a site that passed does not flicker out as more noisy points arrive), the
+    edge distance less the margin, and another landable class no longer ends the region (the
+    labels of close views flip between landable classes: the shipped model calls a paved quay
+    sand from 4-9 m, which cut the chosen site's region and aborted eight descents in a row;
+    water, buildings, obstacles and unobserved ground still end it, and the geometry is
+    re-tested as before); obstacle clearance and point density are kept as they are."""
     if factor == 1.0:
         return cfg
     return dataclasses.replace(
@@ -747,7 +751,8 @@ def relaxed_for_target(cfg: SiteSearchConfig, factor: float) -> SiteSearchConfig
         max_torque_nm=cfg.torque_limit_nm * factor,
         # the edge: a chosen site may use its margin (never closer than the footprint itself);
         # region edges come from projected labels and move by a cell or two as the map fills
-        min_edge_distance_m=max(cfg.footprint_radius_m, cfg.edge_distance_limit_m - cfg.margin_m))
+        min_edge_distance_m=max(cfg.footprint_radius_m, cfg.edge_distance_limit_m - cfg.margin_m),
+        other_landable_is_edge=False)
 
 
 def _evaluate_target(clean: _Clean, grids: _MapGrids | None, target_xy: np.ndarray, class_index: int,

@@ -338,3 +338,17 @@ def test_target_retest_may_use_the_edge_margin_but_not_the_footprint():
     at = (2.85, 0.0)  # edge distance under the 0.5 m footprint itself: fails even when chosen
     res = search_sites(pts, lab, config=cfg, target=(at, PAVED), target_radius_m=0.0, target_relax=1.25)
     assert res.target is None and res.target_reason == "near_edge"
+
+
+def test_target_retest_keeps_a_region_that_close_views_relabel_as_another_landable_class():
+    # A chosen paved site 0.35 m from where close views call the ground sand (landable): a new
+    # site there fails near_edge; the chosen one passes its re-test. Water there still fails it.
+    from shared_schema.classes import SAND
+
+    paved = cloud(-3, 0, -3, 3, label=PAVED, seed=31)
+    for other, want in ((SAND, None), (WATER, "near_edge")):
+        pts, lab = merge(paved, cloud(0, 3, -3, 3, label=other, seed=32))
+        assert reason_at(pts, lab, (-0.35, 0.0))[0] == "near_edge"
+        res = search_sites(pts, lab, target=((-0.35, 0.0), PAVED), target_radius_m=0.0, target_relax=1.25)
+        got = res.target_reason if res.target is None else None
+        assert got == want, f"next to {other}: re-test gave {got}, want {want}"
