@@ -4,9 +4,13 @@ through the real service on a real bus.
 
     python -m tools.bench.bench_vision [--threads 2] [--n 20] [--json out.json]
 
-Timing uses Fast-SCNN with the shipped architecture exported at each size (weights do not change
-the cost). "service path" is what the vision service does per frame outside the camera: decode
-the CameraImage from bytes, resize, infer, resize back, candidates, LabelMask (zlib), encode.
+Timing uses Fast-SCNN with the shipped model's weights exported at each size (the weights do not
+change the inference cost, but they do change what follows it: random weights give a speckled
+mask whose candidates and compression cost differ from a real one), on a simulator frame (the
+default world from 30 m) resized to each size. "service path" is what the vision service does per
+frame outside the camera: decode the CameraImage from bytes, resize, infer, resize back,
+candidates, LabelMask (zlib), encode. The bare session and the service path run interleaved,
+call by call, so that the machine's load falls on both alike.
 """
 
 from __future__ import annotations
@@ -34,7 +38,34 @@ def _best(fn, n: int) -> list[float]:
     return out
 
 
-def bench_size(h: int, w: int, n: int, threads: int, tmp: Path) -> dict:
+def _interleaved(fns: dict, n: int) -> dict[str, list[float]]:
+    """Times (ms) of each function, called in turn n times after one warm-up call each."""
+    out: dict[str, list[float]] = {k: [] for k in fns}
+    for fn in fns.values():
+        fn()
+    for _ in range(n):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            out[k].append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def sim_frame() -> np.ndarray:
+    """A 424x240 frame of the default world from 30 m (what the shipped model was trained on)."""
+    from tools.sim.camera import Camera
+    from tools.sim.dataset import _load, body_pose
+    from tools.sim.world import SimWorld
+
+    scn = _load("default", 1, {})
+    world = SimWorld(scn)
+    cam = Camera.from_config(scn.camera, seed=1)
+    T = body_pose(10.0, 5.0, 30.0 + float(world.height_at(10.0, 5.0)), 0.3, 0.0, 0.0) @ cam.T_body_camera
+    return cam.render(world, T, stamp_ns=1).rgb
+
+
+def bench_size(h: int, w: int, n: int, threads: int, tmp: Path, frame: np.ndarray | None = None,
+               weights: str | None = None) -> dict:
     import onnxruntime as ort
     import torch
 
@@ -46,18 +77,25 @@ def bench_size(h: int, w: int, n: int, threads: int, tmp: Path) -> dict:
     from tools.train.export import export_onnx
     from tools.train.fastscnn import FastSCNN
 
+    import cv2
+
     torch.manual_seed(0)
     net = FastSCNN().eval()
+    if weights:
+        from tools.train.export import load_onnx_weights
+
+        load_onnx_weights(net, weights)
     path = tmp / f"fs_{h}x{w}.onnx"
     export_onnx(net, path, (h, w), model_version="bench")
-    rng = np.random.default_rng(0)
-    img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    if frame is None:
+        img = np.random.default_rng(0).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    else:
+        img = np.ascontiguousarray(cv2.resize(frame, (w, h), interpolation=cv2.INTER_LINEAR))
     # bare session: the graph alone on a model-size uint8 frame
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     feed = {sess.get_inputs()[0].name: img[None]}
-    bare = _best(lambda: sess.run(None, feed), n)
     # service path
     seg = Segmenter(path, intra_op_threads=threads)
     K = np.array([[w * 0.72, 0, w / 2], [0, w * 0.72, h / 2], [0, 0, 1.0]])
@@ -71,7 +109,8 @@ def bench_size(h: int, w: int, n: int, threads: int, tmp: Path) -> dict:
         extract_candidates(labels, K, 30.0, min_area_px=200)
         m.LabelMask.from_labels(labels, stamp_ns=1, seq=1, info=info, class_digest=digest, model="b").encode()
 
-    svc = _best(service_path, n)
+    times = _interleaved({"bare": lambda: sess.run(None, feed), "service": service_path}, n)
+    bare, svc = times["bare"], times["service"]
     # torch eager (float input, normalised, argmax)
     torch.set_num_threads(threads)
     x = torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255.0
@@ -146,12 +185,16 @@ def main(argv: list[str] | None = None) -> int:
         hw = json.loads(read_model_metadata(model)["input_size_hw"])
         sizes.insert(0, (int(hw[0]), int(hw[1])))
     rows = []
+    shipped = Path(model).is_file()
+    frame = sim_frame()
     with tempfile.TemporaryDirectory() as d:
         for h, w in sizes:
-            rows.append(bench_size(h, w, args.n if h < 1024 else max(5, args.n // 4), args.threads, Path(d)))
+            rows.append(bench_size(h, w, args.n if h < 1024 else max(5, args.n // 4), args.threads, Path(d),
+                                   frame=frame, weights=model if shipped else None))
     lat = latency_through_service(100, args.threads, model) if Path(model).is_file() else None
     out = [f"machine: {platform.machine()} {os.cpu_count()} cores, python {platform.python_version()}, "
-           f"onnxruntime CPU, {args.threads} threads; load {os.getloadavg()[0]:.1f}",
+           f"onnxruntime CPU, {args.threads} threads; load {os.getloadavg()[0]:.1f}; "
+           f"{'shipped weights' if shipped else 'random weights'}, a simulator frame; medians",
            "", "| input | bare ORT ms | service path ms | overhead | torch eager ms | fps (bare) |",
            "|---|---|---|---|---|---|"]
     for r in rows:
