@@ -66,6 +66,7 @@ def sim_frame() -> np.ndarray:
 
 def bench_size(h: int, w: int, n: int, threads: int, tmp: Path, frame: np.ndarray | None = None,
                weights: str | None = None) -> dict:
+    import cv2
     import onnxruntime as ort
     import torch
 
@@ -76,8 +77,6 @@ def bench_size(h: int, w: int, n: int, threads: int, tmp: Path, frame: np.ndarra
     from shared_schema.classes import class_table_digest
     from tools.train.export import export_onnx
     from tools.train.fastscnn import FastSCNN
-
-    import cv2
 
     torch.manual_seed(0)
     net = FastSCNN().eval()
