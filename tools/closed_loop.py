@@ -80,6 +80,9 @@ class TrialOptions:
     intruder_lead_m: float = 4.0
     intruder_exit_m: float = 10.0
     intruder_speed_mps: float = 1.3
+    # key expressions under uav/<vehicle_id>/ to record to <out>/flight.mcap (tools.record), e.g.
+    # ["sensors/**", "flight/**", "mapping/landing_sites"]; empty: no recording
+    record: list[str] = field(default_factory=list)
 
 
 # A mission for the simulator's worlds: search from 30 m (the camera then sees ~41 x 24 m),
@@ -319,6 +322,7 @@ def run_trial(out: str | Path, opts: TrialOptions) -> TrialResult:
     t0 = time.monotonic()
     final_phase = None
     health: dict[str, msg.Health] = {}
+    recorder = None
     try:
         subs = [
             _sub(router, keys.topic(FLIGHT_STATE), msg.FlightState, lambda m: w.states.append((time.monotonic() - t0, m))),
@@ -335,6 +339,11 @@ def run_trial(out: str | Path, opts: TrialOptions) -> TrialResult:
             _sub(router, keys.health("*"), msg.Health, lambda m: health.__setitem__(m.service, m)),
         ]
         watcher = LivelinessWatcher(router, keys)
+        if opts.record:
+            from tools.record import Recorder, resolve_keys
+
+            recorder = Recorder(router, resolve_keys(opts.record, opts.vehicle_id), out / "flight.mcap",
+                                metadata={"scenario": opts.scenario, "seed": str(opts.seed)})
         intruder = None
         if opts.intruder_at_height_m is not None:
             intruder = _Intruder(opts, router.declare_publisher(keys.topic(SIM_WALKER)))
@@ -393,6 +402,9 @@ def run_trial(out: str | Path, opts: TrialOptions) -> TrialResult:
                 p.kill()
         for f in logs:
             f.close()
+        if recorder is not None:
+            recorder.close()
+            log.info("recorded %s: %s", recorder.path, recorder.stats)
         router.close()
     res = _result(out, opts, w, outcome, final_phase, duration, health,
                   None if intruder is None else intruder.sent)

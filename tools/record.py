@@ -420,8 +420,10 @@ class ReplayStats:
 
 def replay(session: Any, path: str | Path, rate: float | None = 1.0, keys: list[str] | None = None,
            loops: int | None = 1, stop: threading.Event | None = None, remap_vehicle: str | None = None,
-           salvage: bool = False, settle_s: float = 0.5) -> ReplayStats:
+           salvage: bool = False, settle_s: float = 0.5, until_s: float | None = None) -> ReplayStats:
     """Publish a recording into the bus. rate None = as fast as possible; loops None = forever.
+    until_s: only the messages logged up to this many seconds after the recording's first
+    message (of those replayed), e.g. a flight up to the moment its site was chosen.
 
     The schedule: message i goes out at start + (log_time_i - log_time_0) / rate; a message that
     is due already goes out at once (the player never skips). `settle_s` gives subscribers time
@@ -432,6 +434,9 @@ def replay(session: Any, path: str | Path, rate: float | None = 1.0, keys: list[
     stats = ReplayStats()
     # read (and check) the whole file before publishing anything unless salvaging
     msgs = list(read_messages(path, keys, salvage=salvage))
+    if msgs and until_s is not None:
+        end = msgs[0].log_time_ns + int(until_s * 1e9)
+        msgs = [m for m in msgs if m.log_time_ns <= end]
     if not msgs:
         log.warning("%s: nothing to replay%s", path, f" on {keys}" if keys else "")
         return stats
@@ -556,7 +561,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     session = _open(args)
     try:
         st = replay(session, args.file, rate=rate, keys=keys, loops=None if args.loop else 1, stop=stop,
-                    remap_vehicle=args.remap_vehicle, salvage=args.salvage)
+                    remap_vehicle=args.remap_vehicle, salvage=args.salvage, until_s=args.until)
         if not stop.is_set():
             # let the last messages leave before the session closes: a fast replay on a loaded
             # machine lost its tail when the process exited at once (fresh-clone CI)
@@ -601,6 +606,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--loop", action="store_true", help="start over at the end until Ctrl-C")
     pl.add_argument("--remap-vehicle", metavar="ID", help="publish uav/<old>/... as uav/<ID>/...")
     pl.add_argument("--salvage", action="store_true", help="replay the readable part of a damaged file")
+    pl.add_argument("--until", type=float, metavar="S",
+                    help="only the first S seconds (from the first replayed message)")
     _bus_args(pl)
     pl.set_defaults(func=_cmd_replay)
     i = sub.add_parser("info", help="keys, types, counts and time span of a recording")

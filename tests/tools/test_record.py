@@ -203,6 +203,22 @@ def test_fast_filtered_remapped_looped_replay(client_settings, recording):
     assert took < rec_span / 4, f"--fast took {took:.3f} s for a {rec_span:.3f} s recording"
 
 
+def test_replay_until_publishes_only_the_first_seconds(client_settings, recording):
+    path, sent = recording
+    rec = _recorded(path)
+    cut_s = (rec[len(rec) // 2].log_time_ns - rec[0].log_time_ns) / 1e9
+    want = [(r.key, r.data) for r in rec if r.log_time_ns - rec[0].log_time_ns <= cut_s * 1e9]
+    assert 0 < len(want) < len(rec), "the cut must fall inside the recording"
+    with open_session(client_settings) as player, open_session(client_settings) as listener:
+        sink = Sink(listener, "uav/t1/**")
+        time.sleep(0.3)
+        stats = record.replay(player, path, rate=None, until_s=cut_s, settle_s=0.3)
+        sink.wait(len(want), 5.0)
+        time.sleep(0.3)
+    assert stats.messages == len(want), (stats.messages, len(want))
+    assert [(k, d) for k, d, _ in sink.items] == want
+
+
 def test_replay_stops_on_event(client_settings, recording):
     path, _ = recording
     stop = threading.Event()

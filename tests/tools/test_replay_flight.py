@@ -1,0 +1,101 @@
+"""Replaying a recorded flight's sensor topics through vision and mapping reproduces its landing
+choice (issue 9).
+
+A closed loop on the CI world (simulator, vision, mapping, flight as real processes; the shipped
+models on onnxruntime; MAVSDK against the simulated vehicle) records the bus to MCAP while it
+flies. Then only what the vehicle's sensors and autopilot gave (`sensors/**` and
+`flight/telemetry`) is replayed at the recorded rate, up to the moment the mission chose its site
+(the first FlightState in FINAL), into a fresh vision service and a fresh mapping service on
+another router. The replayed system must choose the same class of ground, and the live mission's
+site, re-tested by name in the replayed map (as flight re-tests the site it lands on), must pass
+there and score high enough to be among the sites the replayed mapping lists: over a flat pad
+many sites tie near the score's ceiling, so "the same site" is "a site the replayed system
+offers, where the live one was", not the same rank.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from services.mapping.service import MappingConfig, MappingService
+from services.mapping.sites import search_sites
+from services.runtime import Bus, Fifo, open_session
+from services.runtime.config import load_config
+from services.vision.service import VisionConfig, VisionService
+from shared_schema import Keys, decode_as
+from shared_schema import messages as m
+from shared_schema.keys import FLIGHT_STATE, MAPPING_SITES
+from tools.closed_loop import TrialOptions, run_trial
+from tools.record import read_messages, replay, resolve_keys
+
+CI_MISSION = {"takeoff_alt_m": 4.0, "search_alt_m": 15.0, "map_alt_m": 8.0, "map_min_alt_m": 6.0,
+              "search_extent_m": 30.0, "search_leg_m": 12.0}
+REPLAYED = ["sensors/**", "flight/telemetry"]
+
+
+def _start(svc):
+    t = threading.Thread(target=svc.run, daemon=True, name=type(svc).__name__)
+    t.start()
+    return t
+
+
+def _stop(svc, t) -> None:
+    svc.request_stop()
+    t.join(timeout=15)
+    assert not t.is_alive(), f"{type(svc).__name__} did not stop"
+
+
+@pytest.mark.timeout(600)
+def test_replayed_sensors_through_vision_and_mapping_choose_the_flights_site(tmp_path, client_settings):
+    out = tmp_path / "trial"
+    res = run_trial(out, TrialOptions(scenario="ci_pad", timeout_s=300, mission=CI_MISSION, print_phases=False,
+                                      record=[*REPLAYED, "flight/state"]))
+    assert res.outcome == "landed", f"the recorded flight did not land: {res.summary()}"
+    keys = Keys("uav1")
+    rec = out / "flight.mcap"
+    finals = [(r.log_time_ns, msg) for r in read_messages(rec, [keys.topic(FLIGHT_STATE)])
+              if (msg := decode_as(m.FlightState, r.data)).phase == "FINAL" and msg.target_m is not None]
+    assert finals, "the recording holds no FINAL FlightState with a target"
+    chosen_log_ns, chosen = finals[0]
+    replayed = resolve_keys(REPLAYED, "uav1")
+    first_ns = next(iter(read_messages(rec, replayed))).log_time_ns
+    until_s = (chosen_log_ns - first_ns) / 1e9
+    assert until_s > 10, f"the site was chosen {until_s:.1f} s into the recording"
+
+    zenoh = {"zenoh": client_settings.model_dump(mode="json")}
+    vision = VisionService(load_config(out / "config" / "vision.toml", VisionConfig, zenoh))
+    mapping = MappingService(load_config(out / "config" / "mapping.toml", MappingConfig, zenoh))
+    with open_session(client_settings) as s:
+        sites = Fifo(1000)
+        Bus(s, keys).subscribe(MAPPING_SITES, sites.put)
+        tv, tm = _start(vision), _start(mapping)
+        time.sleep(2.0)  # both services up and subscribed (a new publisher needs ~1 s)
+        stats = replay(s, rec, rate=1.0, keys=replayed, until_s=until_s)
+        time.sleep(2.0)  # the last sweeps and masks fused, a site search published
+        _stop(vision, tv)
+        _stop(mapping, tm)
+    got = [ls for ls in sites.drain() if ls.sites]
+    sent = sum(1 for r in read_messages(rec, replayed) if r.log_time_ns <= chosen_log_ns)
+    assert stats.messages == sent and sent > 30 * until_s, (stats, sent)
+    assert got, f"the replayed mapping published no landing site (vision {vision.stats.snapshot()})"
+    best = got[-1].sites[0]
+    assert best.class_id == chosen.target_class_id, (
+        f"replayed best site is class {best.class_id} at {best.position_m}, the flight chose class "
+        f"{chosen.target_class_id} at {chosen.target_m}")
+    target = (np.asarray(chosen.target_m, float), int(chosen.target_class_id))
+    res2 = search_sites(mapping.semantic.points().astype(np.float64), mapping.semantic.best_label(),
+                        mapping.semantic.confidence(), mapping.site_config, target=target, target_radius_m=0.0)
+    assert res2.target is not None and res2.target_reason is None, (
+        f"the flight's site {chosen.target_m} fails in the replayed map: {res2.target_reason}")
+    # ranked among the sites the replayed system offers flight (its published top list): the
+    # score (eq. 5, a product of inverses with floors) spreads by several times between two maps
+    # that differ by a sweep, so "as good as the best" is "good enough to be listed"
+    listed = got[-1].sites
+    assert res2.target.score >= listed[-1].score, (
+        f"the flight's site scores {res2.target.score:.3g} in the replayed map, below all {len(listed)} listed "
+        f"sites (best {best.score:.3g} at {best.position_m}, last {listed[-1].score:.3g})")
+    assert abs(best.position_m[2] - chosen.target_m[2]) <= 0.15, (best.position_m, chosen.target_m)
