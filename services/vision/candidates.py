@@ -35,6 +35,7 @@ across frames is the tracker's job).
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -124,6 +125,7 @@ def extract_candidates(
     ref_area_m2: float = 25.0,
     ref_area_frac: float = 0.02,
     min_area_m2: float | None = None,
+    max_pixels: int | None = None,
 ) -> list[Candidate]:
     """Connected landable regions of a label image as scored candidates, best first.
 
@@ -136,9 +138,23 @@ def extract_candidates(
     max_candidates: keep at most this many (best first).
     weights: (w_class, w_area, w_compact) of the score (see the module docstring).
     min_area_m2: with K and altitude, regions under this ground area are dropped too.
+    max_pixels: a larger label image is searched at every s-th row and column (s the smallest
+        integer that brings it under this), the opening kernel shrunk to match (the largest odd
+        width under open_kernel_px / s: none at s = 2), and the regions scaled back to
+        full-resolution pixels (area x s^2, positions and sizes x s): the connected regions are
+        most of the cost.
     """
     K = _check_inputs(labels, K, altitude_m)
     h, w = labels.shape
+    s = 1
+    if max_pixels is not None and labels.size > max_pixels > 0:
+        s = int(math.ceil(math.sqrt(labels.size / max_pixels)))
+        while (-(-h // s)) * (-(-w // s)) > max_pixels:
+            s += 1
+        labels = labels[::s, ::s]
+        # an odd kernel (an even one shifts the opened region by a pixel), at most 1/s as wide
+        k = max(1, open_kernel_px // s)
+        open_kernel_px = k if k % 2 else k - 1
     px_m2 = ground_pixel_area_m2(K, altitude_m) if K is not None else None
     kernel = np.ones((open_kernel_px, open_kernel_px), np.uint8) if open_kernel_px > 1 else None
     n_prio = len(LANDING_PRIORITY)
@@ -152,7 +168,8 @@ def extract_candidates(
             continue
         n, comp, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
         for j in range(1, n):
-            area = int(stats[j, cv2.CC_STAT_AREA])
+            area_s = int(stats[j, cv2.CC_STAT_AREA])
+            area = area_s * s * s
             if area < min_area_px:
                 continue
             area_m2 = area * px_m2 if px_m2 is not None else None
@@ -167,9 +184,13 @@ def extract_candidates(
             pts = np.concatenate(contours, axis=0).reshape(-1, 2).astype(np.float32) + np.float32([x, y])
             (rcx, rcy), (rw, rh), angle = cv2.minAreaRect(pts)
             # minAreaRect spans pixel centres: add one pixel per side for the covered extent
-            rect_area = max((rw + 1.0) * (rh + 1.0), float(area))
-            compactness = float(area) / rect_area
-            cx, cy = float(centroids[j, 0]), float(centroids[j, 1])
+            rect_area = max((rw + 1.0) * (rh + 1.0), float(area_s))
+            compactness = float(area_s) / rect_area
+            # sample (u, v) of the subsampled mask is pixel (s u, s v) of the full one
+            cx, cy = s * float(centroids[j, 0]), s * float(centroids[j, 1])
+            if s > 1:  # back to full-resolution pixels
+                x, y, bw, bh = x * s, y * s, min(bw * s, w - x * s), min(bh * s, h - y * s)
+                rcx, rcy, rw, rh = s * rcx, s * rcy, (rw + 1.0) * s - 1.0, (rh + 1.0) * s - 1.0
             rank = priority_rank(cls)
             class_term = max(0.0, 1.0 - rank / n_prio)
             if area_m2 is not None:

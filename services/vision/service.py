@@ -51,6 +51,10 @@ class SegmentationConfig(StrictModel):
     rate_hz_while_tracking: float = Field(2.0, ge=0.0)
     min_area_px: int = Field(200, ge=1)
     max_candidates: int = Field(16, ge=1)
+    # larger masks are searched for candidates at every s-th pixel (results in full-resolution
+    # pixels): at 512x1024 the connected regions cost 4-11 ms, a quarter of the inference;
+    # the simulator's 424x240 frames are under it
+    candidates_max_pixels: int = Field(131_072, ge=1024)
 
 
 class TrackerSettings(StrictModel):
@@ -247,7 +251,8 @@ class VisionService(Service):
         alt = self.altitude_m()
         sc = self.config.segmentation
         cands = extract_candidates(labels, frame.info.K, alt if alt and alt > 0.5 else None,
-                                   min_area_px=sc.min_area_px, max_candidates=sc.max_candidates)
+                                   min_area_px=sc.min_area_px, max_candidates=sc.max_candidates,
+                                   max_pixels=sc.candidates_max_pixels)
         self._cand_objs = cands
         self.last_candidates = msg.Candidates(stamp_ns=frame.stamp_ns, seq=frame.seq, width=frame.info.width,
                                               height=frame.info.height, altitude_m=alt,

@@ -101,11 +101,15 @@ def bench_size(h: int, w: int, n: int, threads: int, tmp: Path, frame: np.ndarra
     info = m.CameraInfo(w, h, K, np.zeros(5))
     wire = m.CameraImage(1, 1, "rgb8", img, None, info).encode()
     digest = class_table_digest()
+    from services.vision.service import SegmentationConfig
+
+    sc = SegmentationConfig()  # the service's defaults
 
     def service_path():
         frame = decode_as(m.CameraImage, wire)
         labels = seg.segment(frame.data)
-        extract_candidates(labels, K, 30.0, min_area_px=200)
+        extract_candidates(labels, K, 30.0, min_area_px=sc.min_area_px, max_candidates=sc.max_candidates,
+                           max_pixels=sc.candidates_max_pixels)
         m.LabelMask.from_labels(labels, stamp_ns=1, seq=1, info=info, class_digest=digest, model="b").encode()
 
     times = _interleaved({"bare": lambda: sess.run(None, feed), "service": service_path}, n)

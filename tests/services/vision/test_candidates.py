@@ -99,3 +99,32 @@ def test_empty_and_bad_inputs():
         extract_candidates(np.zeros((10, 10), np.uint8), K, -1.0)
     with pytest.raises(CandidateInputError, match="intrinsics"):
         extract_candidates(np.zeros((10, 10), np.uint8), np.eye(2), 10.0)
+
+
+def test_large_masks_are_searched_subsampled_with_full_resolution_results():
+    # a 512x1024 mask: a rotated paved rectangle, a grass disc and a sand strip on water
+    import cv2
+
+    h, w = 512, 1024
+    labels = np.full((h, w), WATER, np.uint8)
+    box = cv2.boxPoints(((300.0, 250.0), (360.0, 180.0), 20.0)).astype(np.int32)
+    cv2.fillPoly(labels, [box], PAVED)
+    cv2.circle(labels, (760, 200), 90, GRASS, -1)
+    labels[420:470, 100:900] = SAND
+    K = np.array([[700.0, 0, w / 2], [0, 700.0, h / 2], [0, 0, 1]])
+    full = extract_candidates(labels, K, 30.0, min_area_px=200)
+    fast = extract_candidates(labels, K, 30.0, min_area_px=200, max_pixels=131_072)
+    assert [c.class_index for c in fast] == [c.class_index for c in full] == [PAVED, GRASS, SAND]
+    for a, b in zip(full, fast, strict=True):
+        assert abs(b.area_px - a.area_px) <= 0.02 * a.area_px, (a.class_name, a.area_px, b.area_px)
+        assert abs(b.area_m2 - a.area_m2) <= 0.02 * a.area_m2
+        assert np.hypot(*np.subtract(b.centroid_px, a.centroid_px)) <= 1.0, (a.centroid_px, b.centroid_px)
+        assert np.hypot(*np.subtract(b.centroid_offset_m, a.centroid_offset_m)) <= 0.05
+        # each edge is sampled every s = 2 px, and the full-resolution opening trims a pixel more
+        assert np.abs(np.subtract(b.bbox_xywh, a.bbox_xywh)).max() <= 3, (a.bbox_xywh, b.bbox_xywh)
+        assert np.hypot(*np.subtract(b.rotated_rect[0], a.rotated_rect[0])) <= 1.5
+        assert np.abs(np.subtract(b.rotated_rect[1], a.rotated_rect[1])).max() <= 3.0, (a.rotated_rect, b.rotated_rect)
+        assert abs(b.compactness - a.compactness) <= 0.03 and abs(b.score - a.score) <= 0.01
+    # under the limit nothing changes
+    small = labels[::2, ::2].copy()
+    assert extract_candidates(small, min_area_px=50, max_pixels=131_072) == extract_candidates(small, min_area_px=50)
