@@ -57,13 +57,19 @@ def test_replayed_sensors_through_vision_and_mapping_choose_the_flights_site(tmp
     assert res.outcome == "landed", f"the recorded flight did not land: {res.summary()}"
     keys = Keys("uav1")
     rec = out / "flight.mcap"
-    finals = [(r.log_time_ns, msg) for r in read_messages(rec, [keys.topic(FLIGHT_STATE)])
-              if (msg := decode_as(m.FlightState, r.data)).phase == "FINAL" and msg.target_m is not None]
-    assert finals, "the recording holds no FINAL FlightState with a target"
-    chosen_log_ns, chosen = finals[0]
+    # one pass over the recording: the replayed keys' log times and the FINAL FlightStates
+    state_key = keys.topic(FLIGHT_STATE)
     replayed = resolve_keys(REPLAYED, "uav1")
-    first_ns = next(iter(read_messages(rec, replayed))).log_time_ns
-    until_s = (chosen_log_ns - first_ns) / 1e9
+    times, finals = [], []
+    for r in read_messages(rec, [*replayed, state_key]):
+        if r.key != state_key:
+            times.append(r.log_time_ns)
+        elif (msg := decode_as(m.FlightState, r.data)).phase == "FINAL" and msg.target_m is not None:
+            finals.append((r.log_time_ns, msg))
+    assert finals, "the recording holds no FINAL FlightState with a target"
+    assert times, "the recording holds no sensor message"
+    chosen_log_ns, chosen = finals[0]
+    until_s = (chosen_log_ns - times[0]) / 1e9
     assert until_s > 10, f"the site was chosen {until_s:.1f} s into the recording"
 
     zenoh = {"zenoh": client_settings.model_dump(mode="json")}
@@ -79,7 +85,7 @@ def test_replayed_sensors_through_vision_and_mapping_choose_the_flights_site(tmp
         _stop(vision, tv)
         _stop(mapping, tm)
     got = [ls for ls in sites.drain() if ls.sites]
-    sent = sum(1 for r in read_messages(rec, replayed) if r.log_time_ns <= chosen_log_ns)
+    sent = sum(1 for t in times if t <= chosen_log_ns)
     assert stats.messages == sent and sent > 30 * until_s, (stats, sent)
     assert got, f"the replayed mapping published no landing site (vision {vision.stats.snapshot()})"
     best = got[-1].sites[0]
