@@ -24,6 +24,18 @@ stopping at the first class that yields a valid site:
      site plane within `descent_radius_m` (the descent cylinder);
    - near_edge: the distance from the centre to the edge of the class's region (cells of
      other labels, or unobserved cells) below `min_edge_distance_m`;
+   - elevated: the site stands on a surface above the ground around it (a flat roof, a car,
+     a container: flat and level to every test above, and a roof is often labelled paved by
+     the camera). The lowest map point per `surface_cell_m` cell is split into surfaces where
+     neighbouring cells differ by more than `surface_step_m` (a wall; kerbs and slopes up to
+     ~30 deg do not split); the site is rejected when cells of another surface more than
+     `drop_height_m` below it lie within `drop_radius_m` in at least `min_drop_sectors` of the
+     8 compass sectors round it (and `min_drop_cells` in all). A smooth hill is one surface and
+     passes; a pit, a trench or a terrace wall on one side fills 1-4 sectors and passes; a
+     pier or terrace with the drop on most sides is rejected with the roofs. In eval_sites'
+     worlds, candidates on roofs and cars saw the drop in 7-8 sectors, ground candidates beside
+     the sloped ramp's 2.6 m trench in 1-2. A roof wider than ~2 x drop_radius_m (less the
+     shadow of its walls) shows no ground round its middle and is not recognised;
 4. score = 1 / (max(sigma_z, floor) * max(alpha, floor) * max(T, floor)) (eq. 5), and the
    top k spatially distinct sites are returned.
 
@@ -50,7 +62,8 @@ from shared_schema.classes import CLASS_NAMES, LANDABLE, LANDING_PRIORITY, NUM_C
 
 log = logging.getLogger(__name__)
 
-REASONS: tuple[str, ...] = ("too_few_points", "rough", "no_plane", "slope", "unstable", "obstacle", "near_edge")
+REASONS: tuple[str, ...] = ("too_few_points", "rough", "no_plane", "slope", "unstable", "obstacle", "near_edge",
+                            "elevated")
 PASSED = -1  # reason code of a candidate that passed every test
 
 # no_site reasons
@@ -93,6 +106,13 @@ class SiteSearchConfig:
     unobserved_gap_m: float = 0.3  # empty gaps narrower than ~2x this inside a region are filled
     edge_min_class_fraction: float = 0.5  # a grid cell belongs to the region above this share of its labelled points
     other_landable_is_edge: bool = True  # False: other landable classes do not end a region
+    # elevated surfaces (roofs, cars): see the module docstring; drop_height_m = inf turns it off
+    surface_cell_m: float = 0.5
+    surface_step_m: float = 0.3  # between neighbouring cells: a wall, not a kerb or a slope
+    drop_height_m: float = 1.0
+    drop_radius_m: float = 12.0
+    min_drop_cells: int = 4  # of surface_cell_m: 1 m^2 of lower ground at the default
+    min_drop_sectors: int = 5  # of 8 compass sectors: lower ground on most sides, not one
     min_label_confidence: float = 0.0  # points below are treated as unlabelled
     sigma_floor_m: float = 0.005
     alpha_floor_rad: float = math.radians(0.5)
@@ -111,6 +131,10 @@ class SiteSearchConfig:
             "ransac_inlier_m",
             "max_slope_deg",
             "grid_cell_m",
+            "surface_cell_m",
+            "surface_step_m",
+            "drop_height_m",
+            "drop_radius_m",
         )
         for name in positive:
             if not getattr(self, name) > 0:
@@ -118,7 +142,8 @@ class SiteSearchConfig:
         for name in ("margin_m", "min_density_per_m2", "obstacle_clearance_m", "unobserved_gap_m"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"SiteSearchConfig.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("max_neighbours", "ransac_iterations", "ransac_eval_points", "top_k", "min_cells", "bump_min_points"):
+        for name in ("max_neighbours", "ransac_iterations", "ransac_eval_points", "top_k", "min_cells", "bump_min_points",
+                     "min_drop_cells", "min_drop_sectors"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SiteSearchConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.min_inlier_ratio <= 1:
@@ -232,6 +257,8 @@ class CandidateEvaluation:
     yaw_rad: np.ndarray  # (C,) float32
     obstacle_height_m: np.ndarray  # (C,) float32 highest point above the plane in the cylinder
     edge_distance_m: np.ndarray  # (C,) float32
+    drop_m: np.ndarray  # (C,) float32 site height above the lowest other surface near it (NaN: none)
+    drop_sectors: np.ndarray  # (C,) int8 compass sectors (of 8) holding ground over drop_height_m below
     score: np.ndarray  # (C,) float64, 0 where rejected
     timings_ms: dict[str, float] = field(default_factory=dict)  # wall time per step
 
@@ -341,12 +368,15 @@ def _gather(grid: _Grid, table: np.ndarray, ci: np.ndarray, cj: np.ndarray, sten
 
 @dataclass
 class _MapGrids:
-    """Class-independent grids over all (finite) points: max height and label counts per cell."""
+    """Class-independent grids over all (finite) points: max height and label counts per cell,
+    and (lazily, for the elevated test) the surfaces of the lowest points on a coarser grid."""
 
     grid: _Grid
     count_labelled: np.ndarray  # (nx*ny,) int64, points with a label per cell
     count_label: np.ndarray  # (NUM_CLASSES, nx*ny) int64
     zmax: np.ndarray  # (nx*ny,) float64, -inf where empty
+    points: np.ndarray  # (N,3) the points the grids were built from
+    _surfaces: tuple[tuple[float, float], _Grid, np.ndarray, np.ndarray] | None = None  # lazily
 
     @staticmethod
     def build(clean: _Clean, cfg: SiteSearchConfig) -> _MapGrids:
@@ -360,7 +390,30 @@ class _MapGrids:
         count_label = np.bincount(lab[has] * ncell + cell[has], minlength=NUM_CLASSES * ncell).reshape(NUM_CLASSES, ncell)
         zmax = np.full(ncell, -np.inf)
         np.maximum.at(zmax, cell, clean.points[:, 2])
-        return _MapGrids(grid, count_label.sum(axis=0), count_label, zmax)
+        return _MapGrids(grid, count_label.sum(axis=0), count_label, zmax, clean.points)
+
+    def surfaces(self, cell_m: float, step_m: float) -> tuple[_Grid, np.ndarray, np.ndarray]:
+        """(grid, lowest z per cell (+inf where empty), surface label per cell) of the map on a
+        cell_m grid; label 0 is an empty cell or one that differs by more than step_m from a
+        4-neighbour (the band along a wall)."""
+        if self._surfaces is None or self._surfaces[0] != (cell_m, step_m):
+            g = _Grid.around(self.grid.origin, self.grid.origin + np.array(self.grid.shape) * self.grid.cell_m,
+                             cell_m, 0.0, len(self.zmax))
+            z = np.full(g.shape[0] * g.shape[1], np.inf)
+            np.minimum.at(z, g.flat(self.points[:, :2]), self.points[:, 2])
+            z = z.reshape(g.shape)
+            occ = np.isfinite(z)
+            zn = np.where(occ, z, np.nan)  # a difference with an empty cell is nan: no jump
+            step = np.zeros_like(occ)
+            jump = np.abs(np.diff(zn, axis=0)) > step_m
+            step[1:] |= jump
+            step[:-1] |= jump
+            jump = np.abs(np.diff(zn, axis=1)) > step_m
+            step[:, 1:] |= jump
+            step[:, :-1] |= jump
+            lab, _ = ndimage.label(occ & ~step)
+            self._surfaces = ((cell_m, step_m), g, z.ravel(), lab.ravel())
+        return self._surfaces[1], self._surfaces[2], self._surfaces[3]
 
     def edge_distance_map(self, class_index: int, cfg: SiteSearchConfig) -> np.ndarray:
         """(nx*ny,) float32 distance, m, from each cell to the edge of the class's region."""
@@ -516,6 +569,8 @@ def _empty_eval(centres: np.ndarray) -> CandidateEvaluation:
         yaw_rad=nanf.copy(),
         obstacle_height_m=nanf.copy(),
         edge_distance_m=nanf.copy(),
+        drop_m=nanf.copy(),
+        drop_sectors=np.zeros(C, dtype=np.int8),
         score=np.zeros(C),
     )
 
@@ -671,6 +726,11 @@ def _evaluate_class(
         near = e < cfg.edge_distance_limit_m
         alive = reject(alive, near, "near_edge")
     _tick("edge")
+    # Step 3g: not on a roof: no other surface far below, near the site.
+    if alive.size and math.isfinite(cfg.drop_height_m):
+        high, ev.drop_m[alive], ev.drop_sectors[alive] = _elevated(grids, centres[alive], ev.centre_xyz[alive, 2], cfg)
+        alive = reject(alive, high, "elevated")
+    _tick("elevated")
     # Step 4: score, eq. 5.
     ev.reason[alive] = PASSED
     s = np.maximum(ev.sigma_z_m[alive], cfg.sigma_floor_m).astype(np.float64)
@@ -679,6 +739,41 @@ def _evaluate_class(
     ev.score[alive] = 1.0 / (s * a * t)
     _tick("score")
     return ev
+
+
+def _elevated(grids: _MapGrids, centres: np.ndarray, z_site: np.ndarray, cfg: SiteSearchConfig,
+              chunk: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step 3g for (C,2) centres at plane heights (C,): (elevated (C,) bool; drop_m (C,)
+    float32, the site's height above the lowest cell of another surface within drop_radius_m,
+    NaN when there is none; drop_sectors (C,) int8, how many of the 8 compass sectors round the
+    site hold at least one cell of another surface over drop_height_m below it)."""
+    g, zlow, lab = grids.surfaces(cfg.surface_cell_m, cfg.surface_step_m)
+    foot = _stencil(cfg.footprint_radius_m, g.cell_m)
+    disc = _stencil(cfg.drop_radius_m, g.cell_m)
+    disc = disc[np.any(disc != 0, axis=1)]
+    sector = (np.floor((np.arctan2(disc[:, 1], disc[:, 0]) + math.pi) / (math.pi / 4)).astype(np.int64)) % 8
+    by_sector = [np.flatnonzero(sector == k) for k in range(8)]
+    high = np.zeros(centres.shape[0], dtype=bool)
+    drop = np.full(centres.shape[0], np.nan, dtype=np.float32)
+    sectors = np.zeros(centres.shape[0], dtype=np.int8)
+    for k in range(0, centres.shape[0], chunk):  # bounded memory: (chunk, |disc|) at a time
+        sl = slice(k, k + chunk)
+        gi, gj = g.index(centres[sl])
+        # the site's surface: the one at its centre, else the largest label under its footprint
+        # (0 only when the whole footprint is wall band or empty)
+        own, inside = _gather(g, lab, gi, gj, foot)
+        surface = lab[gi * g.shape[1] + gj]
+        surface = np.where(surface > 0, surface, np.where(inside, own, 0).max(axis=1))
+        z, inside = _gather(g, zlow, gi, gj, disc)
+        other, _ = _gather(g, lab, gi, gj, disc)
+        low = inside & np.isfinite(z) & (other != surface[:, None])
+        depth = np.where(low, z_site[sl, None] - z, -np.inf)
+        deepest = depth.max(axis=1)
+        drop[sl] = np.where(np.isfinite(deepest), deepest, np.nan)
+        below = depth > cfg.drop_height_m
+        sectors[sl] = sum(below[:, idx].any(axis=1).astype(np.int8) for idx in by_sector)
+        high[sl] = (np.count_nonzero(below, axis=1) >= cfg.min_drop_cells) & (sectors[sl] >= cfg.min_drop_sectors)
+    return high, drop, sectors
 
 
 def _downsample_centres(xy: np.ndarray, spacing_m: float) -> np.ndarray:

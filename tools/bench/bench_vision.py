@@ -24,6 +24,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -64,8 +65,10 @@ def sim_frame() -> np.ndarray:
     return cam.render(world, T, stamp_ns=1).rgb
 
 
-def bench_size(h: int, w: int, n: int, threads: int, tmp: Path, frame: np.ndarray | None = None,
-               weights: str | None = None) -> dict:
+def bench_size(h: int, w: int, n: int, threads: int, tmp: Path, service_config: Any,
+               frame: np.ndarray | None = None, weights: str | None = None) -> dict:
+    """service_config: the vision service's SegmentationConfig, whose candidate settings the
+    service path uses."""
     import cv2
     import onnxruntime as ort
     import torch
@@ -101,9 +104,7 @@ def bench_size(h: int, w: int, n: int, threads: int, tmp: Path, frame: np.ndarra
     info = m.CameraInfo(w, h, K, np.zeros(5))
     wire = m.CameraImage(1, 1, "rgb8", img, None, info).encode()
     digest = class_table_digest()
-    from services.vision.service import SegmentationConfig
-
-    sc = SegmentationConfig()  # the service's defaults
+    sc = service_config
 
     def service_path():
         frame = decode_as(m.CameraImage, wire)
@@ -182,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     from services.vision.segmenter import read_model_metadata
     from services.vision.service import SegmentationConfig
 
-    model = SegmentationConfig().model
+    service_config = SegmentationConfig()  # the service's defaults
+    model = service_config.model
     sizes = [(512, 1024), (1024, 2048)]
     if Path(model).is_file():
         hw = json.loads(read_model_metadata(model)["input_size_hw"])
@@ -193,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as d:
         for h, w in sizes:
             rows.append(bench_size(h, w, args.n if h < 1024 else max(5, args.n // 4), args.threads, Path(d),
-                                   frame=frame, weights=model if shipped else None))
+                                   service_config, frame=frame, weights=model if shipped else None))
     lat = latency_through_service(100, args.threads, model) if Path(model).is_file() else None
     out = [f"machine: {platform.machine()} {os.cpu_count()} cores, python {platform.python_version()}, "
            f"onnxruntime CPU, {args.threads} threads; load {os.getloadavg()[0]:.1f}; "

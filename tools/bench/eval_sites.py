@@ -25,8 +25,10 @@ rough_paved and no_safe_site):
    services.mapping.fusion.label_points (camera projection, z-buffer occlusion) and
    integrated into a SemanticVoxelMap (0.15 m voxels); the map within 30 m of the vehicle is
    searched with (points, best_label, confidence).
-   Label modes: "gt" (the camera's ground-truth labels) and "noisy" (`--flip` of the
-   projected labels per frame replaced by a uniformly drawn other class, before fusion).
+   Label modes: "gt" (the camera's ground-truth labels), "noisy" (`--flip` of the
+   projected labels per frame replaced by a uniformly drawn other class, before fusion) and
+   "roofs_paved" (every building pixel labelled paved: the shipped model's commonest
+   confusion, 0.27 building IoU, roofs mostly called paved; see the flat_roofs scenario).
 3. The searches: services.mapping.sites.search_sites with the default SiteSearchConfig but the
    scenario's vehicle footprint (footprint_radius_m = scn.landing.footprint_radius_m; more
    fields with `--search-config`), and the baseline services.mapping.px4_slp.px4_slp_search,
@@ -72,13 +74,14 @@ from scipy import ndimage
 from services.mapping.fusion import SemanticVoxelMap, label_points
 from services.mapping.px4_slp import Px4SlpConfig, px4_slp_search
 from services.mapping.sites import SiteSearchConfig, SiteSearchResult, search_sites
-from shared_schema.classes import CLASS_NAMES, LANDING_PRIORITY, NUM_CLASSES
+from shared_schema.classes import BUILDING, CLASS_NAMES, LANDING_PRIORITY, NUM_CLASSES, PAVED
 
 log = logging.getLogger("eval_sites")
 
 ADVERSARIAL = ("pad_beside_trees", "water_near_paved", "sloped_ramp", "rough_paved", "no_safe_site")
 METHODS = ("sites", "px4_slp", "px4_slp_voxel")
-MODES = ("gt", "noisy")
+MODES = ("gt", "noisy", "roofs_paved")
+DEFAULT_MODES = ("gt", "noisy")
 
 # mission / mapping-service values this evaluation copies (services/flight/mission.py,
 # services/mapping/service.py)
@@ -112,7 +115,7 @@ class WorldSpec:
 class EvalOptions:
     poses: int = 8
     flip: float = 0.07
-    modes: tuple[str, ...] = MODES
+    modes: tuple[str, ...] = DEFAULT_MODES
     size_m: float | None = None  # world size override
     search: tuple[tuple[str, Any], ...] = ()  # SiteSearchConfig fields over the defaults
 
@@ -344,6 +347,8 @@ def eval_world(spec: WorldSpec, opts: EvalOptions) -> dict[str, Any]:
     for mode in opts.modes:
         if mode == "gt":
             labels = [f.labels for f in frames]
+        elif mode == "roofs_paved":
+            labels = [np.where(f.labels == BUILDING, PAVED, f.labels).astype(f.labels.dtype) for f in frames]
         else:
             nrng = scn.rng("eval-sites-flip")
             labels = [flip_labels(f.labels, opts.flip, nrng) for f in frames]
@@ -486,7 +491,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size-m", type=float, default=None, help="override every world's size_m")
     ap.add_argument("--poses", type=int, default=8, help="static MAP-phase poses per world")
     ap.add_argument("--flip", type=float, default=0.07, help="fraction of labels flipped in the noisy mode")
-    ap.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
+    ap.add_argument("--modes", nargs="+", choices=MODES, default=list(DEFAULT_MODES))
     ap.add_argument("--search-config", default=None, metavar="TOML",
                     help="SiteSearchConfig fields over the defaults (footprint_radius_m defaults to the scenario's)")
     ap.add_argument("--no-bench", action="store_true", help="skip the runtime benchmark")

@@ -47,6 +47,7 @@ import logging
 import sys
 import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -270,20 +271,36 @@ def load_onnx_weights(
     return meta
 
 
+@dataclass
+class _ChannelMoments:
+    """Per-channel sum and sum of squares of (N, C, H, W) tensors, in float64."""
+
+    s1: torch.Tensor | None = None
+    s2: torch.Tensor | None = None
+    n: int = 0
+
+    def add(self, y: torch.Tensor) -> None:
+        y = y.double()
+        s1, s2 = y.sum((0, 2, 3)), (y * y).sum((0, 2, 3))
+        self.s1 = s1 if self.s1 is None else self.s1 + s1
+        self.s2 = s2 if self.s2 is None else self.s2 + s2
+        self.n += y.numel() // y.shape[1]
+
+    def mean_var(self) -> tuple[torch.Tensor, torch.Tensor]:
+        mean = self.s1 / self.n
+        return mean, (self.s2 / self.n - mean * mean).clamp_min(1e-8)
+
+
 def _calibrate_unfolded(
     net: nn.Module, folded: list[tuple[nn.Conv2d, nn.BatchNorm2d, torch.Tensor]], batches: Sequence[torch.Tensor]
 ) -> None:
-    """Per-channel output statistics of each folded conv (eval mode), written into its norm."""
-    sums: dict[int, list[torch.Tensor]] = {}
+    """Per-channel output statistics of each folded conv (eval mode), written into its norm.
+    Running sums, not the outputs: 32 full-resolution feature maps per layer would take GBs."""
+    stats = [_ChannelMoments() for _ in folded]
 
     def hook(i):
         def fn(_m, _inp, out):
-            y = out.detach().double()
-            dims = (0, 2, 3)
-            acc = sums.setdefault(i, [torch.zeros(out.shape[1], dtype=torch.float64)] * 2 + [0])
-            acc[0] = acc[0] + y.sum(dims)
-            acc[1] = acc[1] + (y * y).sum(dims)
-            acc[2] += y.numel() // y.shape[1]
+            stats[i].add(out.detach())
 
         return fn
 
@@ -297,10 +314,8 @@ def _calibrate_unfolded(
         for h in handles:
             h.remove()
         net.train(was_training)
-    for i, (_conv, bn, b) in enumerate(folded):
-        s1, s2, n = sums[i]
-        mean = s1 / n
-        var = (s2 / n - mean * mean).clamp_min(1e-8)
+    for (_conv, bn, b), st in zip(folded, stats, strict=True):
+        mean, var = st.mean_var()
         bn.running_mean.copy_(mean.float())
         bn.running_var.copy_((var - bn.eps).clamp_min(1e-8).float())
         bn.weight.copy_(torch.sqrt(bn.running_var + bn.eps))

@@ -23,7 +23,7 @@ from services.mapping.sites import (
     evaluate_candidates,
     search_sites,
 )
-from shared_schema.classes import GRASS, OBSTACLE, PAVED, VEGETATION, WATER
+from shared_schema.classes import BUILDING, GRASS, OBSTACLE, PAVED, VEGETATION, WATER
 
 NOISE_M = 0.03
 DENSITY = 150.0  # points per m^2
@@ -352,3 +352,87 @@ def test_target_retest_keeps_a_region_that_close_views_relabel_as_another_landab
         res = search_sites(pts, lab, target=((-0.35, 0.0), PAVED), target_radius_m=0.0, target_relax=1.25)
         got = res.target_reason if res.target is None else None
         assert got == want, f"next to {other}: re-test gave {got}, want {want}"
+
+
+def box(x0, x1, y0, y1, height, top=PAVED, wall=None, density=DENSITY, seed=0):
+    """A closed box standing on z = 0: its roof (label `top`) and, when `wall` is a label, its
+    four walls (as the LiDAR sees them from the side)."""
+    roof = cloud(x0, x1, y0, y1, lambda x, y: np.full_like(x, height), label=top, density=density, seed=seed)
+    if wall is None:
+        return roof
+    rng = np.random.default_rng(seed + 1)
+    parts = [roof]
+    for (ax, ay), (bx, by) in (((x0, y0), (x1, y0)), ((x1, y0), (x1, y1)), ((x1, y1), (x0, y1)), ((x0, y1), (x0, y0))):
+        n = int(math.hypot(bx - ax, by - ay) * height * density / 2)
+        t = rng.uniform(0, 1, n)
+        pts = np.c_[ax + t * (bx - ax), ay + t * (by - ay), rng.uniform(0, height, n)]
+        parts.append((pts, np.full(n, wall, dtype=np.int64)))
+    return merge(*parts)
+
+
+def ground_around(x0, x1, y0, y1, holes, label=GRASS, density=60.0, seed=0, z_fn=None):
+    """Ground over a rectangle, without the points under the boxes `holes` [(x0, x1, y0, y1)]."""
+    pts, lab = cloud(x0, x1, y0, y1, z_fn, label=label, density=density, seed=seed)
+    keep = np.ones(len(pts), dtype=bool)
+    for hx0, hx1, hy0, hy1 in holes:
+        keep &= ~((pts[:, 0] > hx0) & (pts[:, 0] < hx1) & (pts[:, 1] > hy0) & (pts[:, 1] < hy1))
+    return pts[keep], lab[keep]
+
+
+def test_flat_roof_labelled_paved_is_elevated_and_grass_beside_it_wins():
+    # A 10 x 10 m building 4 m tall whose flat roof the camera calls paved, on grass: flat and
+    # level to every other test, and paved outranks grass. Without the walls (the LiDAR saw
+    # only the roof and the ground) and with them (labelled building).
+    for walls in (None, BUILDING):
+        pts, lab = merge(ground_around(-15, 15, -15, 15, [(-5, 5, -5, 5)], seed=31),
+                         box(-5, 5, -5, 5, 4.0, wall=walls, seed=32))
+        name, ev = reason_at(pts, lab, (0.0, 0.0))
+        assert name == "elevated", f"roof centre (walls {walls}) failed for {name}"
+        assert 3.8 < ev.drop_m[0] < 4.2, f"roof stands {ev.drop_m[0]:.2f} m above the ground, want 4"
+        assert ev.drop_sectors[0] == 8, f"ground below in {ev.drop_sectors[0]} of 8 sectors round the roof"
+        off = SiteSearchConfig(drop_height_m=math.inf)
+        assert reason_at(pts, lab, (0.0, 0.0), cfg=off)[0] == "passed", "without the test the roof passes"
+        res = search_sites(pts, lab)
+        assert res.rejected["elevated"] > 0
+        assert res.best is not None and res.class_index == GRASS, f"best {res.best} of class {res.class_index}"
+        for s in res.sites:
+            x, y, z = s.position_m
+            assert max(abs(x), abs(y)) > 5.0 and abs(z) < 0.1, f"site {s.position_m} on the roof"
+
+
+def test_car_roof_is_elevated_but_the_ground_beside_the_car_is_not():
+    # a car (4.5 x 1.8 x 1.5 m) whose roof is labelled paved, on a paved yard
+    pts, lab = merge(ground_around(-10, 10, -10, 10, [(-2.25, 2.25, -0.9, 0.9)], label=PAVED, seed=33),
+                     box(-2.25, 2.25, -0.9, 0.9, 1.5, seed=34))
+    cfg = SiteSearchConfig(footprint_radius_m=0.4, margin_m=0.1)  # a small vehicle fits the roof
+    name, ev = reason_at(pts, lab, (0.0, 0.0), cfg=cfg)
+    assert name == "elevated", f"car roof failed for {name}"
+    assert 1.3 < ev.drop_m[0] < 1.7
+    assert ev.drop_sectors[0] == 8
+    # the yard 3 m from the car: the car is above it, nothing below
+    name, ev = reason_at(pts, lab, (0.0, 3.0), cfg=cfg)
+    assert name == "passed", f"yard beside the car rejected: {name}"
+    assert not ev.drop_m[0] > 0.3, f"{ev.drop_m[0]:.2f} m of drop seen from the yard"
+
+
+def test_smooth_hill_top_is_ground_but_a_terrace_over_a_drop_is_not():
+    # a flat-topped mound 3 m high, its flanks 20 deg: one surface, so its top is no roof
+    k = math.tan(math.radians(20))
+    mound = lambda x, y: np.clip(3.0 - k * (np.hypot(x, y) - 3.0), 0.0, 3.0)  # noqa: E731
+    pts, lab = cloud(-15, 15, -15, 15, mound, label=PAVED, density=60.0, seed=35)
+    name, ev = reason_at(pts, lab, (0.0, 0.0))
+    assert name == "passed", f"hill top rejected: {name}"
+    assert np.isnan(ev.drop_m[0]), "the hill is one surface: no other surface below it"
+    # a paved terrace whose ground beyond x = 5 lies 2 m lower, behind a long retaining wall:
+    # the drop fills at most 4 of the 8 sectors round a site 5 m from it, a roof's all 8
+    terrace = lambda x, y: np.where(x > 5, -2.0, 0.0)  # noqa: E731
+    pts, lab = cloud(-15, 15, -10, 10, terrace, label=PAVED, density=60.0, seed=36)
+    name, ev = reason_at(pts, lab, (0.0, 0.0))
+    assert name == "passed", f"terrace 5 m from its wall rejected: {name}"
+    assert 1 <= ev.drop_sectors[0] <= 4 and 1.9 < ev.drop_m[0] < 2.2, (ev.drop_sectors[0], ev.drop_m[0])
+    one_side = SiteSearchConfig(min_drop_sectors=1)
+    assert reason_at(pts, lab, (0.0, 0.0), cfg=one_side)[0] == "elevated", "the drop is within reach"
+    # a 0.5 m step (a loading dock) is under drop_height_m: not elevated
+    dock = lambda x, y: np.where(x > 5, -0.5, 0.0)  # noqa: E731
+    pts, lab = cloud(-15, 15, -10, 10, dock, label=PAVED, density=60.0, seed=37)
+    assert reason_at(pts, lab, (2.0, 0.0))[0] == "passed"

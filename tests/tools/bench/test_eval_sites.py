@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 
-from tools.bench.eval_sites import METHODS, MODES, WorldSpec, choose_area, flip_labels, main
+from tools.bench.eval_sites import DEFAULT_MODES, METHODS, WorldSpec, choose_area, flip_labels, main
 
 FLAT_PAD = """
 name = "flat_pad"
@@ -42,13 +42,13 @@ def test_smoke_two_small_worlds(tmp_path, capsys):
     rep = json.loads(out.read_text())
     assert set(rep) == {"meta", "summary", "worlds", "bench"} and rep["bench"] is None
     assert len(rep["worlds"]) == 2 and rep["meta"]["n_worlds"] == 2
-    assert set(rep["summary"]) == {f"{m}/{mode}" for m in METHODS for mode in MODES}
+    assert set(rep["summary"]) == {f"{m}/{mode}" for m in METHODS for mode in DEFAULT_MODES}
     for s in rep["summary"].values():
         for key in ("safe_rate", "no_site_rate", "unsafe_picks", "missed", "d_best_median_m", "ms_median"):
             assert key in s, f"summary lacks {key}"
     for row in rep["worlds"]:
         assert {"truth", "area", "gt", "noisy", "seconds"} <= set(row)
-        for mode in MODES:
+        for mode in DEFAULT_MODES:
             assert row[mode]["n_points"] > 1000, f"{row['world']}: tiny map in mode {mode}"
             for m in METHODS:
                 j = row[mode][m]
@@ -56,7 +56,7 @@ def test_smoke_two_small_worlds(tmp_path, capsys):
                 assert (j["site"] is None) == (j["safe"] is None)
     flat = next(r for r in rep["worlds"] if r["scenario"] == "flat_pad")
     assert flat["truth"]["safe_exists"], flat["truth"]
-    for mode in MODES:
+    for mode in DEFAULT_MODES:
         j = flat[mode]["sites"]
         assert j["site"] is not None, f"{mode}: no site on a flat pad: {j['no_site']} {j['rejected']}"
         assert j["safe"], f"{mode}: site {j['site']} on a flat pad judged unsafe: {j['why']}"
@@ -92,3 +92,23 @@ def test_world_spec_parsing():
     assert WorldSpec.parse("sloped_ramp") == WorldSpec("sloped_ramp", None)
     assert WorldSpec.parse("/tmp/a.toml:5") == WorldSpec("/tmp/a.toml", 5)
     assert WorldSpec("/tmp/a.toml", None).label == "a:file"
+
+
+def test_flat_roof_labelled_paved_is_not_chosen(tmp_path):
+    # flat_roofs seed 2: with every roof labelled paved (the shipped model's commonest
+    # confusion) and the elevated test off, the search lands on the 3 m roof of a building; with
+    # the test (the default) it chooses the ground. The first half checks the world still
+    # tempts the search; if a simulator change makes it stop, pick another seed.
+    off = tmp_path / "off.toml"
+    off.write_text("drop_height_m = inf\n")
+    rows = {}
+    for name, extra in (("on", []), ("off", ["--search-config", str(off)])):
+        out = tmp_path / f"{name}.json"
+        rc = main(["--world", "flat_roofs:2", "--modes", "roofs_paved", "--no-bench", "--json", str(out), *extra])
+        assert rc == 0
+        rows[name] = json.loads(out.read_text())["worlds"][0]["roofs_paved"]["sites"]
+    assert rows["off"]["safe"] is False and rows["off"]["site"][2] > 2.0, f"without the test: {rows['off']}"
+    j = rows["on"]
+    assert j["safe"] is True, f"with the test the site is unsafe: {j}"
+    assert abs(j["site"][2]) < 0.5, f"site {j['site']} is not on the ground"
+    assert j["rejected"]["elevated"] > 0
