@@ -146,6 +146,8 @@ class SiteSearchConfig:
                      "min_drop_cells", "min_drop_sectors"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SiteSearchConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.min_drop_sectors > 8:
+            raise ValueError(f"SiteSearchConfig.min_drop_sectors is of 8 sectors, got {self.min_drop_sectors}")
         if not 0 < self.min_inlier_ratio <= 1:
             raise ValueError(f"SiteSearchConfig.min_inlier_ratio must be in (0, 1], got {self.min_inlier_ratio}")
         if not 0 < self.edge_min_class_fraction <= 1:
@@ -759,8 +761,8 @@ def _elevated(grids: _MapGrids, centres: np.ndarray, z_site: np.ndarray, cfg: Si
     for k in range(0, centres.shape[0], chunk):  # bounded memory: (chunk, |disc|) at a time
         sl = slice(k, k + chunk)
         gi, gj = g.index(centres[sl])
-        # the site's surface: the one at its centre, else the largest label under its footprint
-        # (0 only when the whole footprint is wall band or empty)
+        # the site's surface: the one at its centre cell, else one under its footprint (the
+        # highest-numbered; 0 only when the whole footprint is wall band or empty)
         own, inside = _gather(g, lab, gi, gj, foot)
         surface = lab[gi * g.shape[1] + gj]
         surface = np.where(surface > 0, surface, np.where(inside, own, 0).max(axis=1))

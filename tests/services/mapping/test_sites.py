@@ -269,6 +269,11 @@ def test_config_from_dict_rejects_unknown_keys():
         SiteSearchConfig.from_dict({"footprint_radius": 0.6})
     with pytest.raises(ValueError, match="max_slope_deg"):
         SiteSearchConfig(max_slope_deg=0)
+    with pytest.raises(ValueError, match="min_drop_sectors"):
+        SiteSearchConfig(min_drop_sectors=9)
+    with pytest.raises(ValueError, match="drop_radius_m"):
+        SiteSearchConfig(drop_radius_m=-1.0)
+    assert SiteSearchConfig.from_dict({"drop_height_m": math.inf}).drop_height_m == math.inf
 
 
 def test_target_is_retested_whatever_its_rank_or_class():
