@@ -130,17 +130,37 @@ def verdict(samples: list[dict[str, Any]], warmup_s: float) -> dict[str, Any]:
             rates.setdefault(name, {})[topic] = {
                 "median": round(float(np.median(v)), 2), "min": round(float(v.min()), 2),
                 "max": round(float(v.max()), 2), "cv": round(float(v.std() / max(v.mean(), 1e-9)), 3)}
+    # the growth's shape: the rate over the window's second half (a leak keeps its slope, a
+    # plateau after a step goes flat) and the mapping service's map sizes (its arrays double
+    # when full, a step in RSS that is data held, bounded by the map's own limits)
+    late = [s for s in after if s["t"] >= (first["t"] + last["t"]) / 2]
+    for name, m in memory.items():
+        t = np.array([s["t"] for s in late if s["rss"].get(name)], float)
+        r = np.array([s["rss"][name] for s in late if s["rss"].get(name)], float) / 2**20
+        m["late_mb_per_min"] = round(float(np.polyfit(t, r, 1)[0]) * 60, 2) if t.size >= 3 else None
+    gauges = {}
+    for name, c1 in last["counters"].items():
+        c0 = first["counters"].get(name, {})
+        g = {k: [c0.get(k), v] for k, v in c1.items() if k.endswith(("_voxels", "_capacity"))}
+        if g:
+            gauges[name] = g
     mem_ok = all(m["growth"] < MEMORY_GROWTH_LIMIT for m in memory.values())
     return {"warmup_s": warmup_s, "window_s": round(last["t"] - first["t"], 1), "memory": memory,
-            "memory_ok": mem_ok, "drops": drops, "drops_beyond_policy": bad_drops, "drops_ok": not bad_drops,
+            "memory_ok": mem_ok, "map_sizes": gauges, "drops": drops, "drops_beyond_policy": bad_drops, "drops_ok": not bad_drops,
             "rates": rates}
 
 
 def markdown(v: dict[str, Any]) -> str:
     lines = [f"Window: {v['window_s']} s after a {v['warmup_s']:.0f} s warm-up.", "",
-             "| process | RSS after warm-up MB | RSS at end MB | growth |", "|---|---|---|---|"]
+             "| process | RSS after warm-up MB | RSS at end MB | growth | second half MB/min |", "|---|---|---|---|---|"]
     for name, m in v["memory"].items():
-        lines.append(f"| {name} | {m['start_mb']} | {m['end_mb']} | {100 * m['growth']:+.1f}% |")
+        slope = m.get("late_mb_per_min")
+        lines.append(f"| {name} | {m['start_mb']} | {m['end_mb']} | {100 * m['growth']:+.1f}% | "
+                     f"{'-' if slope is None else f'{slope:+.2f}'} |")
+    for name, g in v.get("map_sizes", {}).items():
+        lines.append("")
+        lines.append(f"{name} map sizes (after warm-up -> end): "
+                     + ", ".join(f"{k} {a} -> {b}" for k, (a, b) in sorted(g.items())))
     lines += ["", "| service | topic | median Hz | min | max | CV |", "|---|---|---|---|---|---|"]
     for name, topics in v["rates"].items():
         for topic, r in topics.items():

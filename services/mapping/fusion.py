@@ -295,6 +295,11 @@ class SemanticVoxelMap:
     def __len__(self) -> int:
         return self._size
 
+    @property
+    def capacity(self) -> int:
+        """Voxels the arrays hold room for (they double when full and never shrink)."""
+        return int(self._keys.shape[0])
+
     def _grow(self, need: int) -> None:
         cap = self._keys.shape[0]
         if need <= cap:

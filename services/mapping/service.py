@@ -342,6 +342,11 @@ class MappingService(Service):
         if res is None:
             return
         self.stats.count("sweeps_registered")
+        # map sizes as gauges in health counters: the soak tells a growing map from a leak
+        self.stats.set("lio_map_voxels", len(self.lio.map))
+        self.stats.set("lio_map_capacity", self.lio.map.capacity)
+        self.stats.set("semantic_voxels", len(self.semantic))
+        self.stats.set("semantic_capacity", self.semantic.capacity)
         self.poses.add(res.stamp_ns, res.T_map_body)
         odo = msg.Odometry(stamp_ns=int(res.stamp_ns), frame_id="map", child_frame_id="body",
                            position_m=res.position_m, quat_xyzw=res.quat_xyzw,

@@ -25,6 +25,11 @@ class Stats:
         with self._lock:
             self.counters[name] += n
 
+    def set(self, name: str, value: int) -> None:
+        """A gauge: the counter `name` is `value` now (a size, not a count of events)."""
+        with self._lock:
+            self.counters[name] = int(value)
+
     def tick(self, topic: str) -> None:
         """One message on `topic` (sent or received); feeds rates_hz()."""
         now = time.monotonic()

@@ -52,3 +52,23 @@ def test_memory_of_a_process_and_its_children():
         child.kill()
         child.wait()
     assert rss_bytes(child.pid) is None and process_tree_rss(child.pid) is None
+
+
+def test_verdict_reports_the_late_slope_and_the_map_sizes():
+    # a step then flat (the late slope ~0) against a steady leak of 2 MB/min; the mapping
+    # service's map gauges are carried from the first sample after the warm-up to the last
+    mb = 2**20
+    step = [_s(t, {"mapping": (300 if t < 200 else 380) * mb, "leaky": (200 + 2 * t / 60) * mb})
+            for t in range(0, 601, 20)]
+    for s in step:
+        s["counters"] = {"mapping": {"semantic_voxels": 1000 + s["t"], "semantic_capacity": 2048 if s["t"] < 200 else 4096,
+                                     "sweeps_registered": s["t"] * 10}}
+    v = verdict(step, warmup_s=120)
+    assert v["memory"]["mapping"]["growth"] == pytest.approx(380 / 300 - 1, abs=1e-3) and not v["memory_ok"]
+    assert v["memory"]["mapping"]["late_mb_per_min"] == pytest.approx(0.0, abs=1e-6)
+    assert v["memory"]["leaky"]["late_mb_per_min"] == pytest.approx(2.0, abs=1e-3)
+    assert v["map_sizes"] == {"mapping": {"semantic_voxels": [1120, 1600], "semantic_capacity": [2048, 4096]}}
+    from tools.soak import markdown
+
+    text = markdown(v)
+    assert "+0.00" in text and "+2.00" in text and "semantic_capacity 2048 -> 4096" in text

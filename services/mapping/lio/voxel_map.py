@@ -70,6 +70,11 @@ class VoxelMap:
     def __len__(self) -> int:
         return self.n
 
+    @property
+    def capacity(self) -> int:
+        """Voxels the arrays hold room for (they double when full and never shrink)."""
+        return int(self.keys.shape[0])
+
     def _grow(self, need: int) -> None:
         cap = self.keys.shape[0]
         if need <= cap:

@@ -98,6 +98,11 @@ def test_descent_gives_odometry_map_and_a_site(mapping, client_settings):
             f"{np.bincount(snaps[-1].labels[under], minlength=SAND + 1)}")
         counts = mapping.stats.snapshot()[0]
         assert counts.get("sweeps_unlabelled_too_close", 0) >= 10, f"close masks not refused: {counts}"
+        # the map sizes are health gauges (the soak reads them), each within its capacity
+        for name in ("lio_map", "semantic"):
+            n, cap = counts.get(f"{name}_voxels", 0), counts.get(f"{name}_capacity", 0)
+            assert 0 < n <= cap, f"{name}: {n} voxels, capacity {cap}"
+        assert counts["semantic_voxels"] > 1000, counts
         # the site flight lands on is re-tested by name (flight/state target), even off the list
         pub_state = bus.publisher(FLIGHT_STATE)
 
