@@ -72,6 +72,10 @@ class Keys:
     def alive(self, service: str = "*") -> str:
         return f"{self.prefix}/alive/{service if service == '*' else _check_name('service', service)}"
 
+    def gcs_alive(self, station: str = "*") -> str:
+        """A ground station's liveliness token (the only token a ground station may declare)."""
+        return f"{self.prefix}/gcs/alive/{station if station == '*' else _check_name('station', station)}"
+
     def sim(self, rest: str = "**") -> str:
         return f"{self.prefix}/sim/{rest}"
 
@@ -81,4 +85,9 @@ class Keys:
     def service_of_alive_key(self, key: str) -> str | None:
         """`uav/<id>/alive/<service>` -> service, else None."""
         head = f"{self.prefix}/alive/"
+        return key[len(head):] if key.startswith(head) and "/" not in key[len(head):] else None
+
+    def station_of_gcs_alive_key(self, key: str) -> str | None:
+        """`uav/<id>/gcs/alive/<station>` -> station, else None."""
+        head = f"{self.prefix}/gcs/alive/"
         return key[len(head):] if key.startswith(head) and "/" not in key[len(head):] else None

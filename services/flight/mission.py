@@ -58,6 +58,7 @@ ACTIVE = frozenset({SEARCH, APPROACH, MAP, SELECT, FINAL})
 
 SEARCH_PATTERNS = ("expanding_square", "lawnmower")
 MAPPING_LOST_ACTIONS = ("land", "return")
+GCS_LOST_ACTIONS = ("continue", "return")
 FINAL_POSITIONS = ("held_offset", "lio")
 HAZARD_KINDS = ("person", "vehicle", "obstacle")
 
@@ -174,6 +175,12 @@ class MissionConfig:
     vision_lost_timeout_s: float = 10.0
     mapping_lost_timeout_s: float = 10.0
     mapping_lost_action: str = "land"
+    # the ground stations' liveliness (flight counts their gcs/alive tokens). "continue": the
+    # mission needs none. "return": take off only with a ground station, and once every
+    # station has been gone gcs_lost_timeout_s, return home (FINAL lands first: the site is
+    # chosen and the descent under way; an operator's commands cannot reach the vehicle anyway)
+    gcs_lost_action: str = "continue"
+    gcs_lost_timeout_s: float = 10.0
     track_lost_timeout_s: float = 8.0
     # phase timeouts
     preflight_timeout_s: float = 60.0
@@ -197,7 +204,7 @@ class MissionConfig:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if isinstance(v, bool) or f.name in ("search_pattern", "mapping_lost_action", "camera_R_bodyxy_camxy",
-                                                 "final_position"):
+                                                 "final_position", "gcs_lost_action"):
                 continue
             if not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise MissionConfigError(f"mission.{f.name}: {v!r} is not a finite number")
@@ -211,6 +218,8 @@ class MissionConfig:
             raise MissionConfigError(
                 f"mission.mapping_lost_action: {self.mapping_lost_action!r} not in {MAPPING_LOST_ACTIONS}"
             )
+        if self.gcs_lost_action not in GCS_LOST_ACTIONS:
+            raise MissionConfigError(f"mission.gcs_lost_action: {self.gcs_lost_action!r} not in {GCS_LOST_ACTIONS}")
         R = np.asarray(self.camera_R_bodyxy_camxy, dtype=float)
         if R.shape != (2, 2) or not np.all(np.isfinite(R)):
             raise MissionConfigError("mission.camera_R_bodyxy_camxy: must be a finite 2x2 matrix")
@@ -385,7 +394,7 @@ class Hazard:
 
 @dataclass(frozen=True)
 class ServiceAlive:
-    """Liveliness of another service (``vision``, ``mapping``)."""
+    """Liveliness of another service (``vision``, ``mapping``), or ``gcs``: any ground station."""
 
     now_s: float
     name: str
@@ -626,6 +635,7 @@ class Mission:
         self._sites: LandingSites | None = None
         self._best_known: Site | None = None
         self._alive: dict[str, bool] = {}
+        self._gcs_gone_since: float | None = None  # every ground station gone since (mission clock)
         self.link_ok = True
         self._battery_action_done = False
         # phase context
@@ -821,6 +831,8 @@ class Mission:
     def _on_tick(self, ev: Tick) -> None:
         if not self.link_ok or self.phase in TERMINAL:
             return
+        if self._gcs_lost_return():
+            return
         timeout = self.cfg.approval_timeout_s if (self.phase == SELECT and self._awaiting) else None
         if timeout is None:
             timeout = self._hold_timeout() if self.phase == HOLD else self.cfg.phase_timeout_s(self.phase)
@@ -833,6 +845,18 @@ class Mission:
         step = self._STEP.get(self.phase)
         if step is not None:
             step(self)
+
+    def _gcs_lost_return(self) -> bool:
+        """gcs_lost_action "return": every ground station gone for gcs_lost_timeout_s -> RETURN."""
+        c = self.cfg
+        since = self._gcs_gone_since
+        if c.gcs_lost_action != "return" or since is None or self.now_s - since < c.gcs_lost_timeout_s:
+            return False
+        if self.phase in (FINAL, RETURN, LANDED, PREFLIGHT) or not self._airborne():
+            return False
+        self._leave_tracking()
+        self._goto(RETURN, f"ground station gone for {self.now_s - since:.0f} s")
+        return True
 
     def _pos_at(self, t_s: float | None) -> np.ndarray:
         """The vehicle position (3,) at mission time t_s, from the telemetry history."""
@@ -946,6 +970,12 @@ class Mission:
     def _on_alive(self, ev: ServiceAlive) -> None:
         was = self._alive.get(ev.name)
         self._alive[ev.name] = bool(ev.alive)
+        if ev.name == "gcs":
+            if was != ev.alive:
+                self._gcs_gone_since = None if ev.alive else float(ev.now_s)
+                level = "info" if ev.alive else ("warning" if self.cfg.gcs_lost_action == "return" else "info")
+                self._notice(level, "ground station " + ("connected" if was is None else "back" if ev.alive else "gone"))
+            return
         if ev.name == "mapping" and was is not None and was != ev.alive:
             # a restarted mapping service starts a new map in a new frame: sites of the old one
             # no longer mean anything, so none of them may be flown to
@@ -1353,6 +1383,8 @@ class Mission:
             return "vision not alive"
         if c.require_mapping and not self._alive.get("mapping", False):
             return "mapping not alive"
+        if c.gcs_lost_action == "return" and not self._alive.get("gcs", False) and not self._airborne():
+            return "no ground station"
         b = self._tel.battery
         if b is not None and b < c.min_battery_takeoff and not self._airborne():
             return f"battery {b:.0%} below {c.min_battery_takeoff:.0%}"

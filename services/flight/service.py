@@ -111,6 +111,10 @@ class FlightService(Service):
         self.pub_track_req = bus.publisher(FLIGHT_TRACK_REQUEST)
         self.watcher = LivelinessWatcher(bus.session, self.keys,
                                          lambda s, up: self.events.put(("alive", (s, up))))
+        # ground stations: the mission hears "gcs" alive while at least one holds its token
+        self._gcs_stations: set[str] = set()  # kept by the main loop from the watcher's events
+        self.gcs_watcher = LivelinessWatcher(bus.session, self.keys, lambda s, up: self.events.put(("gcs", (s, up))),
+                                             ground_stations=True)
         self.vehicle: VehicleAdapter | None = None
         self._loop = asyncio.new_event_loop()
         self._loop_thread = threading.Thread(target=self._run_loop, name="vehicle", daemon=True)
@@ -221,6 +225,10 @@ class FlightService(Service):
         if kind == "alive":
             service, up = m
             return mi.ServiceAlive(now, service, up) if service in ("vision", "mapping") else None
+        if kind == "gcs":
+            station, up = m
+            (self._gcs_stations.add if up else self._gcs_stations.discard)(station)
+            return mi.ServiceAlive(now, "gcs", bool(self._gcs_stations))
         if kind == "link":
             ok, reason = m
             return mi.LinkRestored(now) if ok else mi.LinkLost(now, reason)
@@ -262,3 +270,5 @@ class FlightService(Service):
             self._loop_thread.join(timeout=5.0)
         if getattr(self, "watcher", None) is not None:
             self.watcher.close()
+        if getattr(self, "gcs_watcher", None) is not None:
+            self.gcs_watcher.close()

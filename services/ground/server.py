@@ -21,6 +21,8 @@ import argparse
 import getpass
 import json
 import logging
+import os
+import re
 import signal
 import threading
 import time
@@ -283,14 +285,24 @@ def make_server(dashboard: Dashboard, host: str = "127.0.0.1", port: int = 8080)
     return srv
 
 
+def station_name(role: str, operator: str, pid: int | None = None) -> str:
+    """The ground station's liveliness name: role, operator and process id, as a key chunk."""
+    op = re.sub(r"[^A-Za-z0-9_-]", "_", operator)[:40] or "gcs"
+    return f"{role}-{op}-{os.getpid() if pid is None else pid}"
+
+
 class GroundStation:
-    """View + dashboard + HTTP server, started in a background thread (used by tests and main)."""
+    """View + dashboard + HTTP server, started in a background thread (used by tests and main).
+    While it runs it holds a liveliness token `gcs/alive/<station_name>`: the vehicle's flight
+    service counts the ground stations by it (mission.gcs_lost_action)."""
 
     def __init__(self, view: VehicleView, role: str, host: str, port: int, operator: str = "gcs") -> None:
         self.view = view
         self.dashboard = Dashboard(view, role, operator)
         self.httpd = make_server(self.dashboard, host, port)
         self.thread = threading.Thread(target=self.httpd.serve_forever, name="ground-http", daemon=True)
+        self.station = station_name(role, operator)
+        self._token = None
 
     @property
     def url(self) -> str:
@@ -298,6 +310,7 @@ class GroundStation:
         return f"http://{host}:{port}"
 
     def start(self) -> GroundStation:
+        self._token = self.view.session.liveliness().declare_token(self.view.keys.gcs_alive(self.station))
         self.thread.start()
         log.info("ground station (%s) for %s at %s", self.dashboard.role, self.view.keys.vehicle_id, self.url)
         return self
@@ -308,6 +321,12 @@ class GroundStation:
         self.httpd.shutdown()
         self.httpd.server_close()
         self.thread.join(2.0)
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:  # the session is already closed
+                log.debug("token undeclare failed", exc_info=True)
+            self._token = None
         self.view.close()
 
 

@@ -25,19 +25,23 @@ def declare_alive(session: zenoh.Session, keys: Keys, service: str) -> zenoh.Liv
 
 class LivelinessWatcher:
     """Tracks which services of a vehicle are alive. `on_change(service, alive)` runs on
-    Zenoh's thread and must not block."""
+    Zenoh's thread and must not block. `ground_stations=True` watches the ground stations'
+    tokens (`gcs/alive/<station>`) instead of the services'."""
 
     def __init__(self, session: zenoh.Session, keys: Keys,
-                 on_change: Callable[[str, bool], None] | None = None) -> None:
+                 on_change: Callable[[str, bool], None] | None = None, ground_stations: bool = False) -> None:
         self._keys = keys
+        self._name_of = keys.station_of_gcs_alive_key if ground_stations else keys.service_of_alive_key
+        self._what = "ground station" if ground_stations else "service"
         self._cv = threading.Condition()
         self._alive: dict[str, float] = {}
         self._on_change = on_change
         self.events: list[tuple[float, str, bool]] = []
-        self._sub = session.liveliness().declare_subscriber(keys.alive("*"), self._on_sample, history=True)
+        key = keys.gcs_alive("*") if ground_stations else keys.alive("*")
+        self._sub = session.liveliness().declare_subscriber(key, self._on_sample, history=True)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        service = self._keys.service_of_alive_key(str(sample.key_expr))
+        service = self._name_of(str(sample.key_expr))
         if service is None:
             return
         up = sample.kind == zenoh.SampleKind.PUT
@@ -49,7 +53,7 @@ class LivelinessWatcher:
                 self._alive.pop(service, None)
             self.events.append((now, service, up))
             self._cv.notify_all()
-        log.info("service %s %s", service, "appeared" if up else "gone")
+        log.info("%s %s %s", self._what, service, "appeared" if up else "gone")
         if self._on_change is not None:
             try:
                 self._on_change(service, up)

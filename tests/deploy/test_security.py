@@ -173,6 +173,28 @@ def test_ground_sees_onboard_liveliness(net):
         watcher.close()
 
 
+@pytest.mark.parametrize("ground", ["ground-observer.json5", "ground-operator.json5"])
+def test_ground_station_liveliness_reaches_compute_but_cannot_forge_a_service(net, ground):
+    # the vehicle counts ground stations by their gcs/alive token (mission.gcs_lost_action);
+    # the same ground session's token on alive/flight (an onboard service's) must not arrive
+    flight = net.open("compute-client.json5")
+    gcs = net.open(ground)
+    stations = LivelinessWatcher(flight, KEYS, ground_stations=True)
+    services = LivelinessWatcher(flight, KEYS)
+    forged = gcs.liveliness().declare_token(KEYS.alive("mapping"))
+    token = gcs.liveliness().declare_token(KEYS.gcs_alive("station-1"))
+    try:
+        assert stations.wait_for("station-1", True, 5.0), "compute did not see the ground station's token"
+        time.sleep(DENY_WAIT_S)  # the forged token was declared first: it had the longer time
+        assert not services.is_alive("mapping"), "a ground station declared an onboard service alive"
+        token.undeclare()
+        assert stations.wait_for("station-1", False, 5.0), "compute did not see the ground station go"
+    finally:
+        forged.undeclare()
+        stations.close()
+        services.close()
+
+
 def _rogue_pki(tmp: Path) -> Path:
     out = tmp / "rogue"
     certs.generate(out, certs.parse_hosts("ground-op=operator"))  # same CN, other CA

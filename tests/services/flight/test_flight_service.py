@@ -3,6 +3,7 @@ commanded over the bus: preflight -> takeoff -> search, then an operator's land_
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
 import sys
@@ -28,7 +29,10 @@ def _wait_phase(states: Fifo, seen: list, phase: str, timeout_s: float) -> bool:
     return False
 
 
-def test_takeoff_search_and_operator_land(tmp_path, client_settings, router_endpoint, subprocess_env):
+@contextlib.contextmanager
+def _flight(tmp_path, client_settings, router_endpoint, subprocess_env, mission_extra: str = ""):
+    """The simulated vehicle and the flight service as processes, and a bus session:
+    yields (session, keys, states Fifo, telemetry Fifo, phases seen)."""
     port = free_port()
     cfg = tmp_path / "flight.toml"
     cfg.write_text(f"""vehicle_id = "fl"
@@ -41,6 +45,7 @@ takeoff_alt_m = 3.0
 search_alt_m = 6.0
 map_alt_m = 4.0
 map_min_alt_m = 3.0
+{mission_extra}
 [vehicle]
 connection_url = "udpin://0.0.0.0:{port}"
 """)
@@ -58,23 +63,11 @@ connection_url = "udpin://0.0.0.0:{port}"
             bus.subscribe(FLIGHT_STATE, states.put)
             bus.subscribe(FLIGHT_TELEMETRY, tel.put)
             w = LivelinessWatcher(s, keys)
-            assert w.wait_for("flight", True, 60), "flight service never came up"
-            assert _wait_phase(states, seen, "SEARCH", 60), f"no SEARCH; phases {seen}"
-            t = tel.drain()
-            assert t, "no telemetry republished on flight/telemetry"
-            z = max(x.position_m[2] for x in t)
-            assert z >= 2.0, f"took off only to {z:.2f} m"
-            s.put(keys.gcs_command("land_now"), m.OperatorCommand(time.time_ns(), "land_now", "test", 1).encode())
-            assert _wait_phase(states, seen, "DISARMED", 60), f"no DISARMED after land_now; phases {seen}"
-            last = None
-            deadline = time.monotonic() + 5
-            while time.monotonic() < deadline and (last is None or last.armed):
-                last = tel.take(0.5) or last
-            assert last is not None and last.landed_state == "ON_GROUND" and not last.armed, last
-            assert last.position_m[2] < 0.5
-            w.close()
-        for a, b in [("PREFLIGHT", "TAKEOFF"), ("TAKEOFF", "SEARCH")]:
-            assert a in seen and b in seen and seen.index(a) < seen.index(b), seen
+            try:
+                assert w.wait_for("flight", True, 60), "flight service never came up"
+                yield s, keys, states, tel, seen
+            finally:
+                w.close()
     finally:
         for p in (flight, sim):
             p.send_signal(signal.SIGINT)
@@ -83,3 +76,42 @@ connection_url = "udpin://0.0.0.0:{port}"
     assert flight.returncode == 0, out_f[-3000:]
     assert "Segmentation fault" not in out_f
 
+
+def _landed(tel: Fifo) -> m.Telemetry:
+    last = None
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and (last is None or last.armed):
+        last = tel.take(0.5) or last
+    assert last is not None and last.landed_state == "ON_GROUND" and not last.armed, last
+    return last
+
+
+def test_takeoff_search_and_operator_land(tmp_path, client_settings, router_endpoint, subprocess_env):
+    with _flight(tmp_path, client_settings, router_endpoint, subprocess_env) as (s, keys, states, tel, seen):
+        assert _wait_phase(states, seen, "SEARCH", 60), f"no SEARCH; phases {seen}"
+        t = tel.drain()
+        assert t, "no telemetry republished on flight/telemetry"
+        z = max(x.position_m[2] for x in t)
+        assert z >= 2.0, f"took off only to {z:.2f} m"
+        s.put(keys.gcs_command("land_now"), m.OperatorCommand(time.time_ns(), "land_now", "test", 1).encode())
+        assert _wait_phase(states, seen, "DISARMED", 60), f"no DISARMED after land_now; phases {seen}"
+        assert _landed(tel).position_m[2] < 0.5
+    for a, b in [("PREFLIGHT", "TAKEOFF"), ("TAKEOFF", "SEARCH")]:
+        assert a in seen and b in seen and seen.index(a) < seen.index(b), seen
+
+
+def test_ground_station_gone_returns_home_when_configured(tmp_path, client_settings, router_endpoint, subprocess_env):
+    # gcs_lost_action = "return": no takeoff without a ground station's token (gcs/alive/*);
+    # once it is gone for gcs_lost_timeout_s the vehicle returns and lands at home
+    extra = 'gcs_lost_action = "return"\ngcs_lost_timeout_s = 2.0'
+    with _flight(tmp_path, client_settings, router_endpoint, subprocess_env, extra) as (s, keys, states, tel, seen):
+        assert not _wait_phase(states, seen, "TAKEOFF", 4), f"took off without a ground station: {seen}"
+        token = s.liveliness().declare_token(keys.gcs_alive("test-station"))
+        assert _wait_phase(states, seen, "SEARCH", 60), f"no SEARCH with a ground station; phases {seen}"
+        token.undeclare()
+        t_gone = time.monotonic()
+        assert _wait_phase(states, seen, "RETURN", 10), f"no RETURN after the ground station left; phases {seen}"
+        assert 1.5 <= time.monotonic() - t_gone <= 6.0, f"RETURN {time.monotonic() - t_gone:.1f} s after it left"
+        assert _wait_phase(states, seen, "DISARMED", 90), f"no DISARMED after RETURN; phases {seen}"
+        home = _landed(tel).position_m
+        assert home[2] < 0.5 and abs(home[0]) < 3.0 and abs(home[1]) < 3.0, f"landed at {home}, not home"

@@ -245,6 +245,7 @@ def test_phase_names_are_the_schema_phases():
         ({"final_timeout_s": float("nan")}, "final_timeout_s"),
         ({"search_pattern": "spiral"}, "search_pattern"),
         ({"mapping_lost_action": "hover"}, "mapping_lost_action"),
+        ({"gcs_lost_action": "land"}, "gcs_lost_action"),
         ({"descent_slow_m_s": 2.0}, "descent_slow_m_s"),
     ],
 )
@@ -270,6 +271,8 @@ def test_config_from_dict_round_trip():
         (("vision", "mapping"), True, 0.3, {}, M.PREFLIGHT, "battery"),
         (("vision", "mapping"), True, 0.9, {}, M.TAKEOFF, None),
         (("vision",), True, 0.9, {"require_mapping": False}, M.TAKEOFF, None),
+        (("vision", "mapping"), True, 0.9, {"gcs_lost_action": "return"}, M.PREFLIGHT, "no ground station"),
+        (("vision", "mapping", "gcs"), True, 0.9, {"gcs_lost_action": "return"}, M.TAKEOFF, None),
     ],
 )
 def test_preflight_checks(alive, telemetry, battery, cfg, expect_phase, problem):
@@ -1234,3 +1237,42 @@ def test_clock_never_goes_back():
     r.send(M.Tick(10.0))
     r.send(M.Tick(5.0))
     assert r.mission.now_s == 10.0
+
+
+# ---- the ground station's link -----------------------------------------------------------------
+
+
+def test_ground_station_gone_returns_home_after_the_timeout_when_configured():
+    r = Scenario(M.MissionConfig(**FAST, gcs_lost_action="return", gcs_lost_timeout_s=5.0))
+    r.alive("vision", "mapping", "gcs")
+    r.to_phase(M.SEARCH)
+    r.run(2.0)
+    r.alive("gcs", alive=False)
+    t_gone = r.t
+    r.run(4.5)  # a short dropout is ridden through
+    assert r.phase not in (M.RETURN, M.LANDED), f"returned after {r.t - t_gone:.1f} s: {r.mission.reason}"
+    r.alive("gcs")  # back: the clock restarts
+    r.run(1.0)
+    r.alive("gcs", alive=False)
+    t_gone = r.t
+    r.run_until(lambda q: q.phase == M.RETURN, max_s=10, what="RETURN after the ground station left")
+    assert 5.0 - 0.15 <= r.t - t_gone <= 5.0 + 0.25, f"RETURN {r.t - t_gone:.2f} s after the station left"
+    assert "ground station gone" in r.mission.reason
+    notices = [c.text for c in r.of(M.Notice)]
+    assert any("ground station gone" in n for n in notices) and any("ground station back" in n for n in notices)
+
+
+def test_ground_station_gone_in_final_lands_and_by_default_changes_nothing():
+    r = Scenario(M.MissionConfig(**FAST, gcs_lost_action="return", gcs_lost_timeout_s=2.0))
+    r.alive("vision", "mapping", "gcs")
+    r.to_phase(M.FINAL)
+    r.alive("gcs", alive=False)
+    r.run_until(lambda q: q.phase == M.LANDED, max_s=120, what="landing with the ground station gone")
+    assert M.RETURN not in [c.new for c in r.phase_changes()]
+    # the default: a flight with a ground station that goes away carries on to its landing
+    r = Scenario(M.MissionConfig(**FAST))
+    r.alive("vision", "mapping", "gcs")
+    r.to_phase(M.SEARCH)
+    r.alive("gcs", alive=False)
+    r.run_until(lambda q: q.phase == M.LANDED, max_s=200, what="landing, ground station gone")
+    assert M.RETURN not in [c.new for c in r.phase_changes()]

@@ -258,6 +258,10 @@ def test_status_once_without_a_vehicle_exits_1(router_endpoint, subprocess_env):
 
 
 def test_lars_ground_subprocess_serves_and_stops_on_sigint(vehicle, router_endpoint, subprocess_env):
+    # the vehicle sees the ground station by its liveliness token while it runs, and sees it go
+    from services.runtime import LivelinessWatcher
+
+    stations = LivelinessWatcher(vehicle.session, vehicle.keys, ground_stations=True)
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     p = subprocess.Popen([sys.executable, "-m", "services.runtime.cli", "ground", "--connect", router_endpoint,
@@ -274,9 +278,13 @@ def test_lars_ground_subprocess_serves_and_stops_on_sigint(vehicle, router_endpo
         assert status == 200
         got = wait_for(lambda: decode_commands(vehicle), 3.0)
         assert [(c.command, c.operator) for _, c in got] == [("resume", "sub")]
+        station = server.station_name("operator", "sub", p.pid)
+        assert stations.wait_for(station, True, 5.0), f"no ground station token; seen {stations.alive()}"
         p.send_signal(signal.SIGINT)
         assert p.wait(timeout=5) == 0
+        assert stations.wait_for(station, False, 5.0), "the ground station's token outlived it"
     finally:
+        stations.close()
         if p.poll() is None:
             p.kill()
             p.wait()
