@@ -67,6 +67,9 @@ class TrackerSettings(StrictModel):
     # lost_score: the shipped model's peak score is ~0.98 on the target and ~0.75 without it
     # (validation pairs, model card), so a frame below 0.85 is not confident
     options: dict[str, Any] = Field(default_factory=lambda: {"lost_score": 0.85})
+    # the class check (TrackerConfig.min_class_fraction) reads the newest segmentation labels
+    # (segmentation.rate_hz_while_tracking, 2 Hz) while they are at most this old; 0: no check
+    labels_max_age_s: float = Field(1.0, ge=0.0)
 
 
 class PreviewConfig(StrictModel):
@@ -170,6 +173,8 @@ class VisionService(Service):
         bus.subscribe(MAPPING_ODOMETRY, self.odometry.put)
         self.last_candidates: msg.Candidates | None = None
         self._cand_objs: list[Candidate] = []
+        self._labels: np.ndarray | None = None  # the newest segmentation (tracker class check)
+        self._labels_t = 0.0
         self._last_seg_t = 0.0
         self._next_preview = 0.0
         self._reported_frame_drops = 0
@@ -254,6 +259,7 @@ class VisionService(Service):
                                    min_area_px=sc.min_area_px, max_candidates=sc.max_candidates,
                                    max_pixels=sc.candidates_max_pixels)
         self._cand_objs = cands
+        self._labels, self._labels_t = labels, time.monotonic()
         self.last_candidates = msg.Candidates(stamp_ns=frame.stamp_ns, seq=frame.seq, width=frame.info.width,
                                               height=frame.info.height, altitude_m=alt,
                                               candidates=[candidate_message(c) for c in cands])
@@ -303,7 +309,10 @@ class VisionService(Service):
             res = self.tracker.init(frame.image_rgb, box, class_index=cls, altitude_m=alt, K=K)
             self._initialised = True
         else:
-            res = self.tracker.track(frame.image_rgb, candidates=self._cand_objs, K=K, altitude_m=alt)
+            age = time.monotonic() - self._labels_t
+            fresh = self._labels is not None and age <= self.config.tracker.labels_max_age_s
+            res = self.tracker.track(frame.image_rgb, candidates=self._cand_objs, K=K, altitude_m=alt,
+                                     labels=self._labels if fresh else None)
         self.last_track = track_message(res, frame, req.request_id, self.ground_offset(res, frame, alt))
         self.pub_track.put(self.last_track)
         self.stats.count("tracks")

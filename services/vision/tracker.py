@@ -19,9 +19,13 @@ Steps of one tracking frame (:meth:`SiamTracker._track_step`):
    window (SiamRPN / SiamMask's test-time rules), move the target there and smooth its size;
 4. warp that cell's mask into the image, threshold, take the largest contour, its
    ``minAreaRect`` and its simplified outline;
-5. state: a raw score under ``lost_score`` holds the last position and marks the frame not
-   confident; ``lost_frames`` such frames in a row, or the box leaving the image (visible
-   fraction under ``min_visible_fraction``), give ``LOST``: no box is published.
+5. state: a raw score under ``lost_score``, or (class check, when ``track`` is given the
+   segmentation's labels and init a class) a box holding less than ``min_class_fraction`` of
+   the target's class, holds the last position and marks the frame not confident;
+   ``lost_frames`` such frames in a row, or the box leaving the image (visible fraction under
+   ``min_visible_fraction``), give ``LOST``: no box is published. The class check is there
+   because the score alone does not drop when the target is gone (the shipped model scored
+   ~0.97 on plain grass after a paved pad left the view).
 
 While ``LOST`` the tracker keeps its template (the same area) and tries to re-acquire it
 (:meth:`SiamTracker._reacquire`): from the segmentation candidates given to ``track`` (same
@@ -456,6 +460,12 @@ class TrackerConfig:
     lost_frames: int = 5  # this many not-confident frames in a row -> LOST
     min_visible_fraction: float = 0.3  # box fraction inside the image below this -> LOST (left the view)
     min_size_px: float = 4.0
+    # class check, when init gave a class and track() gets the segmentation's labels: a frame
+    # whose tracked box's central half holds less than this share of the target's class is
+    # not confident
+    # (the shipped model kept a score of ~0.97 on plain grass after a paved pad left the view,
+    # SiamMask's known failure: its score does not drop when the target is gone)
+    min_class_fraction: float = 0.5
     # re-acquisition while LOST
     reacq_min_score: float = 0.5  # appearance: correlation peak on the candidate's crop
     reacq_max_size_ratio: float = 2.0  # candidate area vs expected target area, either way
@@ -512,6 +522,7 @@ class TrackResult:
     candidate_id: int | None = None
     frames_low: int = 0
     lost_reason: str | None = None
+    class_fraction: float | None = None  # share of the target's class in the box (class check)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -542,6 +553,8 @@ class SiamTracker:
         self._window = np.outer(np.hanning(r), np.hanning(r))
         self._state = IDLE
         self._frame_index = -1
+        self._class_index: int | None = None
+        self._labels: np.ndarray | None = None  # this track() call's class image, for the class check
 
     @classmethod
     def from_config(cls, cfg: TrackerConfig) -> SiamTracker:
@@ -590,12 +603,14 @@ class SiamTracker:
         return res
 
     def track(self, frame_rgb: np.ndarray, candidates: Sequence[Any] | None = None, K: np.ndarray | None = None,
-              altitude_m: float | None = None) -> TrackResult:
+              altitude_m: float | None = None, labels: np.ndarray | None = None) -> TrackResult:
         """Track one frame.
 
         frame_rgb: uint8 (H, W, 3) RGB, the size of the init frame. candidates: segmentation candidates of
         this frame (objects with class_index, area_px, bbox_xywh, id; e.g. services.vision.candidates.Candidate),
         used only while LOST. K: float (3, 3) intrinsics (px). altitude_m: camera height above ground (m).
+        labels: the segmentation's class image of this (or a recent) frame, any resolution (scaled
+        to the frame), for the class check (TrackerConfig.min_class_fraction); None: no check.
         Returns the frame's TrackResult; IDLE (nothing) before init. Raises InvalidFrameError for a frame
         that is not an RGB uint8 image of the init size.
         """
@@ -605,9 +620,30 @@ class SiamTracker:
         if frame.shape[:2] != self._hw:
             raise InvalidFrameError(f"frame size {frame.shape[:2]} differs from the init frame {self._hw}")
         self._frame_index += 1
+        self._labels = labels if labels is not None and self._class_index is not None else None
         if self._state == TRACKING:
             return self._track_step(frame, K, altitude_m)
         return self._reacquire(frame, candidates, K, altitude_m)
+
+    def class_fraction(self, bbox_xywh: Sequence[float]) -> float | None:
+        """Share of the target's class in the central half (w/2 x h/2) of bbox_xywh (frame px)
+        in the labels given to this track() call; None without labels or a class. The central
+        half lies inside a compact area at any rotation (the whole axis-aligned box of a square
+        pad turned 23 deg is 58% pad)."""
+        lab = self._labels
+        if lab is None:
+            return None
+        lab = np.asarray(lab)
+        if lab.ndim != 2 or lab.size == 0:
+            return None
+        hgt, wid = self._hw
+        sy, sx = lab.shape[0] / hgt, lab.shape[1] / wid
+        x, y, w, h = bbox_xywh
+        x, y, w, h = x + w / 4, y + h / 4, w / 2, h / 2
+        x0, x1 = int(np.clip(math.floor(x * sx), 0, lab.shape[1] - 1)), int(np.clip(math.ceil((x + w) * sx), 1, lab.shape[1]))
+        y0, y1 = int(np.clip(math.floor(y * sy), 0, lab.shape[0] - 1)), int(np.clip(math.ceil((y + h) * sy), 1, lab.shape[0]))
+        win = lab[y0:max(y1, y0 + 1), x0:max(x1, x0 + 1)]
+        return float(np.count_nonzero(win == self._class_index)) / max(win.size, 1)
 
     # ----------------------------------------------------------------- steps
 
@@ -650,16 +686,21 @@ class SiamTracker:
         idx = np.unravel_index(int(np.argmax(pscore)), pscore.shape)
         raw = float(score[idx])
         res = TrackResult(state=TRACKING, frame_index=self._frame_index, score=raw)
-        if raw < c.lost_score:  # not confident: hold the last position
+        center, size = self._decode(out, idx)
+        frac = self.class_fraction((center[0] - size[0] / 2, center[1] - size[1] / 2, size[0], size[1]))
+        res.class_fraction = frac
+        wrong_class = frac is not None and frac < c.min_class_fraction
+        if raw < c.lost_score or wrong_class:  # not confident: hold the last position
             self._frames_low += 1
             res.frames_low = self._frames_low
             if self._frames_low >= c.lost_frames:
-                return self._go_lost(res, f"score under {c.lost_score} for {self._frames_low} frames")
+                why = (f"the tracked box is {frac:.0%} the target's class" if wrong_class
+                       else f"score under {c.lost_score}")
+                return self._go_lost(res, f"{why} for {self._frames_low} frames")
             res.bbox_xywh = self._bbox()
             self._fill_servo(res, self._center, K, altitude_m)
             return res
         self._frames_low = 0
-        center, size = self._decode(out, idx)
         lr = float(penalty[idx]) * raw * c.size_lr
         hgt, wid = self._hw
         self._size = np.clip((1.0 - lr) * self._size + lr * size, c.min_size_px, [wid, hgt])
@@ -758,9 +799,12 @@ class SiamTracker:
             idx = np.unravel_index(int(np.argmax(out["score"] * self._window)), (r, r))
             sim = float(out["score"][idx])
             res.score = sim
-            self._local_hits = self._local_hits + 1 if sim >= c.reacq_local_score else 0
+            center, size = self._decode(out, idx)
+            frac = self.class_fraction((center[0] - size[0] / 2, center[1] - size[1] / 2, size[0], size[1]))
+            res.class_fraction = frac
+            ok = sim >= c.reacq_local_score and (frac is None or frac >= c.min_class_fraction)
+            self._local_hits = self._local_hits + 1 if ok else 0
             if self._local_hits >= c.reacq_local_frames:
-                center, size = self._decode(out, idx)
                 self._center, self._size = center, np.maximum(size, c.min_size_px)
                 return self._reacquired(res, out, idx, sim, K, altitude_m)
         return res

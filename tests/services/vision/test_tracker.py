@@ -250,3 +250,28 @@ def test_onnx_contract_checked(exported, tmp_path):
         OnnxBackend(t_path, bad)
     with pytest.raises(FileNotFoundError):
         OnnxBackend(t_path, tmp_path / "missing.onnx")
+
+
+def test_class_check_loses_a_target_whose_box_is_not_its_class():
+    # the same frames twice: labels that put the target's class under it keep TRACKING; labels
+    # (at half resolution: they are scaled to the frame) calling it grass give LOST after
+    # lost_frames frames, however good the appearance score; no labels: no check
+    frames, boxes, masks = make_frames(20, (240, 320), (40, 48), (90.0, 100.0), (2.0, 1.0), seed=7)
+    n_lost = 3
+    right = np.where(masks[:, ::2, ::2].astype(bool), PAVED, GRASS).astype(np.uint8)
+    wrong = np.full_like(right, GRASS)
+    for labels, expect in ((right, TRACKING), (None, TRACKING), (wrong, LOST)):
+        tr = corr_tracker(lost_frames=n_lost, reacq_local=True)
+        tr.init(frames[0], boxes[0], class_index=PAVED)
+        results = []
+        for k in range(1, 20):
+            r = tr.track(frames[k], labels=None if labels is None else labels[k])
+            results.append(r)
+            if labels is right:
+                assert r.confident and r.class_fraction > 0.9, f"frame {k}: {r.state} {r.score:.2f} {r.class_fraction}"
+        states = [r.state for r in results]
+        assert states[-1] == expect, f"labels {'none' if labels is None else int(labels[0].max())}: {states}"
+        if expect == LOST:
+            k = states.index(LOST)
+            assert k + 1 == n_lost, f"LOST at frame {k + 1}, want {n_lost}"
+            assert "class" in results[k].lost_reason and results[k].bbox_xywh is None, results[k]

@@ -206,6 +206,32 @@ def test_ground_link_lost_mission_goes_on(netns_ok, rig_options):
         rig.down()
 
 
+def test_ground_link_lost_returns_home_when_configured(netns_ok, rig_options):
+    # mission.gcs_lost_action = "return": flight counts the ground stations by their gcs/alive
+    # token (`lars ground` in the ground namespace, over the radio link and the secure router's
+    # access control); it takes off only once the station is there, and after the radio is cut
+    # the router drops the station when its lease (3 s, ground-client.json5) runs out, and
+    # gcs_lost_timeout_s later the vehicle returns
+    timeout_s, lease_s = 2.0, 3.0
+    opts = rig_options(services=("vision", "flight"), observers=("cmp",), dashboard=True,
+                       mission={"require_mapping": False, "vision_lost_timeout_s": 4.0,
+                                "gcs_lost_action": "return", "gcs_lost_timeout_s": timeout_s})
+    rig = Rig(opts)
+    try:
+        rig.up()
+        _wait_phase(rig, "SEARCH", 60)
+        before = [p for _, p, _ in rig.events["cmp"].phases()]
+        assert "RETURN" not in before, before
+        t_cut = faults.link_down(rig, "radio", "gcs")
+        ret = _wait_phase(rig, "RETURN", 20, since=t_cut)
+        dt = ret["t"] - t_cut
+        assert "ground station gone" in ret["reason"], ret
+        assert timeout_s + 0.5 <= dt <= timeout_s + lease_s + 3.0, f"RETURN {dt:.1f} s after the radio was cut"
+        log.info(f"ground link down with gcs_lost_action=return: RETURN {dt:.1f} s after the cut")
+    finally:
+        rig.down()
+
+
 def test_stale_namespaces_deleted_live_ones_kept(netns_ok):
     dead = subprocess.Popen(["true"])
     dead.wait()
