@@ -971,7 +971,9 @@ class Mission:
         was = self._alive.get(ev.name)
         self._alive[ev.name] = bool(ev.alive)
         if ev.name == "gcs":
-            if was != ev.alive:
+            if was is None and not ev.alive:
+                self._alive.pop("gcs")  # no station was ever here: nothing was lost
+            elif was != ev.alive:
                 self._gcs_gone_since = None if ev.alive else float(ev.now_s)
                 level = "info" if ev.alive else ("warning" if self.cfg.gcs_lost_action == "return" else "info")
                 self._notice(level, "ground station " + ("connected" if was is None else "back" if ev.alive else "gone"))

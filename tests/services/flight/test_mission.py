@@ -1269,6 +1269,14 @@ def test_ground_station_gone_in_final_lands_and_by_default_changes_nothing():
     r.alive("gcs", alive=False)
     r.run_until(lambda q: q.phase == M.LANDED, max_s=120, what="landing with the ground station gone")
     assert M.RETURN not in [c.new for c in r.phase_changes()]
+    # no station ever seen (the flight service reports the count, so "none" can come first):
+    # nothing was lost, and "return" still waits for one before takeoff
+    r = Rig(M.MissionConfig(gcs_lost_action="return"))
+    r.alive("vision", "mapping")
+    r.alive("gcs", alive=False)
+    r.run(1.0)
+    assert r.phase == M.PREFLIGHT and r.mission._gcs_gone_since is None
+    assert not any("ground station" in c.text for c in r.of(M.Notice))
     # the default: a flight with a ground station that goes away carries on to its landing
     r = Scenario(M.MissionConfig(**FAST))
     r.alive("vision", "mapping", "gcs")
