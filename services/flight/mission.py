@@ -654,7 +654,7 @@ class Mission:
         self._request_id = 0
         self._tracking = False
         self._target_ground_xy: np.ndarray | None = None
-        self._approach_origin_xy: np.ndarray | None = None  # the candidate's ground point when chosen
+        self._approach_origin_xy: np.ndarray | None = None  # the first tracked ground point
         self._approach_since: float | None = None
         self._approach_yaw: float | None = None
         self._rerequest_pending = False
@@ -1280,7 +1280,11 @@ class Mission:
         self._tracking = False
         self._track = None
         self._target_ground_xy = ground_xy
-        self._approach_origin_xy = None if ground_xy is None else np.asarray(ground_xy, float).copy()
+        # drift is measured from the first tracked ground point, not the candidate's centroid:
+        # a region wider than the view (its box the whole frame) or cut by the image edge has
+        # its centroid up to ~20 m from its box centre at 30 m, and three evaluation flights gave
+        # such areas up as "drifted" within a second of the choice (random 118, 121)
+        self._approach_origin_xy = None
         self._approach_since = self.now_s
         self._approach_yaw = self._yaw()
         bbox = None if candidate is None or candidate.bbox_xywh is None else np.asarray(candidate.bbox_xywh, float)

@@ -664,6 +664,22 @@ def test_a_track_that_slides_away_from_the_chosen_area_is_given_up():
     assert r.of(M.StopTrack)
 
 
+def test_drift_counts_from_the_first_tracked_point_not_the_candidates_centroid():
+    # A region wider than the view: its centroid (where the candidate says it is) lies 25 m from
+    # the centre of its box, where the tracker starts and stays. That is no sliding: the vehicle
+    # centres on the tracked point and maps (three evaluation flights gave such areas up as
+    # "drifted 20 m" within a second of the choice).
+    r = Scenario(M.MissionConfig(**FAST, approach_max_drift_m=20.0))
+    r.periodic[0] = lambda q: (candidates(q.t, [candidate(7, PAVED, 900.0, offset_m=cam_offset(q, q.target + [25.0, 0.0]))])
+                               if q.publish_candidates else None)
+    r.to_phase(M.APPROACH)
+    chosen = r.mission._target_ground_xy.copy()
+    assert np.linalg.norm(chosen - (r.target + [25.0, 0.0])) < 1.0, "the candidate's ground point is its centroid"
+    r.run_until(lambda q: q.phase != M.APPROACH, max_s=90, what="leaving APPROACH")
+    assert r.phase == M.MAP, f"{r.phase}: {r.mission.reason}"
+    assert np.linalg.norm(r.vehicle.pos[:2] - r.target) < 1.5, "centred on the tracked point"
+
+
 def test_approach_timeout_counts_across_track_lost_holds():
     # A track that flaps LOST/reacquired every second never lets the vehicle centre; each
     # reacquisition resumes APPROACH, but its timeout counts from the area's choice.
