@@ -77,12 +77,15 @@ connection_url = "udpin://0.0.0.0:{port}"
     assert "Segmentation fault" not in out_f
 
 
-def _landed(tel: Fifo) -> m.Telemetry:
+def _landed(tel: Fifo, on_ground_state: bool = True) -> m.Telemetry:
+    """The first disarmed telemetry within 5 s; on_ground_state: its landed state must say so
+    (the simulated vehicle reports UNKNOWN after its own return-to-launch landing)."""
     last = None
     deadline = time.monotonic() + 5
     while time.monotonic() < deadline and (last is None or last.armed):
         last = tel.take(0.5) or last
-    assert last is not None and last.landed_state == "ON_GROUND" and not last.armed, last
+    assert last is not None and not last.armed, last
+    assert not on_ground_state or last.landed_state == "ON_GROUND", last
     return last
 
 
@@ -113,5 +116,5 @@ def test_ground_station_gone_returns_home_when_configured(tmp_path, client_setti
         assert _wait_phase(states, seen, "RETURN", 10), f"no RETURN after the ground station left; phases {seen}"
         assert 1.5 <= time.monotonic() - t_gone <= 6.0, f"RETURN {time.monotonic() - t_gone:.1f} s after it left"
         assert _wait_phase(states, seen, "DISARMED", 90), f"no DISARMED after RETURN; phases {seen}"
-        home = _landed(tel).position_m
+        home = _landed(tel, on_ground_state=False).position_m
         assert home[2] < 0.5 and abs(home[0]) < 3.0 and abs(home[1]) < 3.0, f"landed at {home}, not home"
