@@ -191,6 +191,12 @@ class MissionConfig:
     # when chosen: beyond, the track slid along something (a long road) and is no longer the
     # area chosen (an evaluation flight followed a road 100 m to the world's edge)
     approach_max_drift_m: float = 20.0
+    # a candidate whose box spans this share of the frame both ways (landable ground all round,
+    # its box the whole image) cannot be tracked as a box: the tracker follows the image itself
+    # and the vehicle chases it (evaluation random 118: three approaches drifted 20 m). The
+    # track is requested on a patch of approach_patch_fraction of the frame at its centroid.
+    approach_wide_fraction: float = 0.9
+    approach_patch_fraction: float = 0.33
     map_timeout_s: float = 60.0
     select_timeout_s: float = 30.0
     approval_timeout_s: float = 60.0
@@ -1288,8 +1294,20 @@ class Mission:
         self._approach_since = self.now_s
         self._approach_yaw = self._yaw()
         bbox = None if candidate is None or candidate.bbox_xywh is None else np.asarray(candidate.bbox_xywh, float)
+        if bbox is not None and self._cands is not None:
+            bbox = self._trackable_box(candidate, bbox, self._cands.width, self._cands.height)
         self._emit(RequestTrack(self._request_id, None if candidate is None else candidate.id,
                                 None if self._cands is None else self._cands.seq, bbox))
+
+    def _trackable_box(self, cand: CandidateInfo, bbox: np.ndarray, width: int, height: int) -> np.ndarray:
+        """The candidate's box, or for one spanning nearly the whole frame a patch at its centroid."""
+        c = self.cfg
+        if bbox[2] < c.approach_wide_fraction * width or bbox[3] < c.approach_wide_fraction * height:
+            return bbox
+        w, h = c.approach_patch_fraction * width, c.approach_patch_fraction * height
+        cx = float(np.clip(cand.centroid_px[0], w / 2, width - w / 2))
+        cy = float(np.clip(cand.centroid_px[1], h / 2, height - h / 2))
+        return np.array([cx - w / 2, cy - h / 2, w, h])
 
     def _rerequest(self) -> None:
         """Request the track again for the fresh candidate nearest the area being approached."""
@@ -1317,6 +1335,8 @@ class Mission:
         self._request_id += 1
         cand = best[1]
         bbox = None if cand.bbox_xywh is None else np.asarray(cand.bbox_xywh, float)
+        if bbox is not None:
+            bbox = self._trackable_box(cand, bbox, cands.width, cands.height)
         self._emit(RequestTrack(self._request_id, cand.id, cands.seq, bbox))
 
     def _enter_map(self, **_) -> None:

@@ -680,6 +680,24 @@ def test_drift_counts_from_the_first_tracked_point_not_the_candidates_centroid()
     assert np.linalg.norm(r.vehicle.pos[:2] - r.target) < 1.5, "centred on the tracked point"
 
 
+def test_a_candidate_spanning_the_frame_is_tracked_on_a_patch_at_its_centroid():
+    # landable ground all round: the candidate's box is the whole 640 x 480 frame; tracking that
+    # box follows the image itself, so the request names a third of the frame at the centroid
+    # (clipped into the image); an ordinary candidate keeps its own box
+    r = Scenario(M.MissionConfig(**FAST))
+    whole = M.CandidateInfo(id=3, class_id=PAVED, area_px=250_000, area_m2=900.0, centroid_px=np.array([600.0, 200.0]),
+                            bbox_xywh=np.array([0, 0, 640, 480]), offset_m=np.zeros(2))
+    r.periodic[0] = lambda q: candidates(q.t, [whole])
+    r.to_phase(M.APPROACH)
+    req = r.of(M.RequestTrack)[-1]
+    x, y, w, h = req.bbox_xywh
+    assert (w, h) == pytest.approx((0.33 * 640, 0.33 * 480)) and x + w == pytest.approx(640.0), req.bbox_xywh
+    assert y + h / 2 == pytest.approx(200.0) and req.candidate_id == 3
+    r = Scenario(M.MissionConfig(**FAST))
+    r.to_phase(M.APPROACH)
+    assert list(r.of(M.RequestTrack)[-1].bbox_xywh) == [300, 220, 40, 40]
+
+
 def test_approach_timeout_counts_across_track_lost_holds():
     # A track that flaps LOST/reacquired every second never lets the vehicle centre; each
     # reacquisition resumes APPROACH, but its timeout counts from the area's choice.
