@@ -465,7 +465,12 @@ class TrackerConfig:
     # not confident
     # (the shipped model kept a score of ~0.97 on plain grass after a paved pad left the view,
     # SiamMask's known failure: its score does not drop when the target is gone)
-    min_class_fraction: float = 0.5
+    # Off by default (0): in closed-loop flights with 0.5 the track flapped LOST/re-acquired 16-29
+    # times per approach (default 102, random 106; some right after init at 0%, which points at
+    # the request's class coming from a newer frame's candidate of the same id), so it is not on
+    # until that is understood. 0.25 keeps a road crossing its box at 45 deg (~0.3-0.4 of the
+    # central half); a target that is gone leaves ~0.0.
+    min_class_fraction: float = 0.0
     # re-acquisition while LOST
     reacq_min_score: float = 0.5  # appearance: correlation peak on the candidate's crop
     reacq_max_size_ratio: float = 2.0  # candidate area vs expected target area, either way

@@ -59,7 +59,8 @@ def _tracker() -> SiamTracker:
     tc = TrackerSettings()
     return SiamTracker.from_config(TrackerConfig.from_dict({"template_model": tc.template_model,
                                                             "search_model": tc.search_model,
-                                                            "intra_op_threads": 1, **tc.options}))
+                                                            "intra_op_threads": 1, **tc.options,
+                                                            "min_class_fraction": 0.25}))
 
 
 def _iou(a, b) -> float:

@@ -261,7 +261,7 @@ def test_class_check_loses_a_target_whose_box_is_not_its_class():
     right = np.where(masks[:, ::2, ::2].astype(bool), PAVED, GRASS).astype(np.uint8)
     wrong = np.full_like(right, GRASS)
     for labels, expect in ((right, TRACKING), (None, TRACKING), (wrong, LOST)):
-        tr = corr_tracker(lost_frames=n_lost, reacq_local=True)
+        tr = corr_tracker(lost_frames=n_lost, reacq_local=True, min_class_fraction=0.25)
         tr.init(frames[0], boxes[0], class_index=PAVED)
         results = []
         for k in range(1, 20):
