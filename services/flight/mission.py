@@ -191,12 +191,11 @@ class MissionConfig:
     # when chosen: beyond, the track slid along something (a long road) and is no longer the
     # area chosen (an evaluation flight followed a road 100 m to the world's edge)
     approach_max_drift_m: float = 20.0
-    # a candidate whose box spans this share of the frame both ways (landable ground all round,
-    # its box the whole image) cannot be tracked as a box: the tracker follows the image itself
-    # and the vehicle chases it (evaluation random 118: three approaches drifted 20 m). The
-    # track is requested on a patch of approach_patch_fraction of the frame at its centroid.
+    # a candidate whose box spans this share of the frame both ways (landable ground all round)
+    # is not tracked: a box of the whole image follows the image itself, and a patch of uniform
+    # terrain slides (evaluation random 118: every approach "drifted 20 m" within 6-12 s). The
+    # vehicle flies to the candidate's ground point (fixed, from the autopilot's position) instead.
     approach_wide_fraction: float = 0.9
-    approach_patch_fraction: float = 0.33
     map_timeout_s: float = 60.0
     select_timeout_s: float = 30.0
     approval_timeout_s: float = 60.0
@@ -661,6 +660,7 @@ class Mission:
         self._tracking = False
         self._target_ground_xy: np.ndarray | None = None
         self._approach_origin_xy: np.ndarray | None = None  # the first tracked ground point
+        self._approach_fixed = False  # approaching a fixed ground point (an area filling the view)
         self._approach_since: float | None = None
         self._approach_yaw: float | None = None
         self._rerequest_pending = False
@@ -1294,20 +1294,17 @@ class Mission:
         self._approach_since = self.now_s
         self._approach_yaw = self._yaw()
         bbox = None if candidate is None or candidate.bbox_xywh is None else np.asarray(candidate.bbox_xywh, float)
-        if bbox is not None and self._cands is not None:
-            bbox = self._trackable_box(candidate, bbox, self._cands.width, self._cands.height)
+        self._approach_fixed = bbox is not None and self._cands is not None and ground_xy is not None and \
+            self._spans_frame(bbox, self._cands.width, self._cands.height)
+        if self._approach_fixed:
+            self._notice("info", "the area fills the view: flying to its ground point without a track")
+            return
         self._emit(RequestTrack(self._request_id, None if candidate is None else candidate.id,
                                 None if self._cands is None else self._cands.seq, bbox))
 
-    def _trackable_box(self, cand: CandidateInfo, bbox: np.ndarray, width: int, height: int) -> np.ndarray:
-        """The candidate's box, or for one spanning nearly the whole frame a patch at its centroid."""
-        c = self.cfg
-        if bbox[2] < c.approach_wide_fraction * width or bbox[3] < c.approach_wide_fraction * height:
-            return bbox
-        w, h = c.approach_patch_fraction * width, c.approach_patch_fraction * height
-        cx = float(np.clip(cand.centroid_px[0], w / 2, width - w / 2))
-        cy = float(np.clip(cand.centroid_px[1], h / 2, height - h / 2))
-        return np.array([cx - w / 2, cy - h / 2, w, h])
+    def _spans_frame(self, bbox: np.ndarray, width: int, height: int) -> bool:
+        f = self.cfg.approach_wide_fraction
+        return bool(bbox[2] >= f * width and bbox[3] >= f * height)
 
     def _rerequest(self) -> None:
         """Request the track again for the fresh candidate nearest the area being approached."""
@@ -1335,8 +1332,6 @@ class Mission:
         self._request_id += 1
         cand = best[1]
         bbox = None if cand.bbox_xywh is None else np.asarray(cand.bbox_xywh, float)
-        if bbox is not None:
-            bbox = self._trackable_box(cand, bbox, cands.width, cands.height)
         self._emit(RequestTrack(self._request_id, cand.id, cands.seq, bbox))
 
     def _enter_map(self, **_) -> None:
@@ -1510,6 +1505,9 @@ class Mission:
     def _step_approach(self) -> None:
         c = self.cfg
         tr = self._track
+        if self._approach_fixed:  # the area fills the view: its ground point, no track
+            self._approach_to(self._target_ground_xy - self._pos()[:2])
+            return
         if self._rerequest_pending:
             self._rerequest()
         if tr is None or tr.state != "TRACKING" or not self._fresh(tr, c.track_max_age_s):
@@ -1528,6 +1526,11 @@ class Mission:
             self._target_ground_xy = self._approach_origin_xy  # exclude where the area was chosen
             self._search_elsewhere(f"track drifted {drift:.0f} m from the chosen area")
             return
+        self._approach_to(off_map)
+
+    def _approach_to(self, off_map: np.ndarray) -> None:
+        """Fly towards a ground offset (map axes), descending once near it; MAP when centred."""
+        c = self.cfg
         v_xy = clip_norm(c.approach_gain_per_s * off_map, c.approach_max_xy_speed_m_s)
         err = float(np.linalg.norm(off_map))
         h = self._height()

@@ -680,19 +680,21 @@ def test_drift_counts_from_the_first_tracked_point_not_the_candidates_centroid()
     assert np.linalg.norm(r.vehicle.pos[:2] - r.target) < 1.5, "centred on the tracked point"
 
 
-def test_a_candidate_spanning_the_frame_is_tracked_on_a_patch_at_its_centroid():
-    # landable ground all round: the candidate's box is the whole 640 x 480 frame; tracking that
-    # box follows the image itself, so the request names a third of the frame at the centroid
-    # (clipped into the image); an ordinary candidate keeps its own box
+def test_a_candidate_spanning_the_frame_is_approached_without_a_track():
+    # landable ground all round: the candidate's box is the whole 640 x 480 frame. Tracking it
+    # follows the image itself (and a patch of uniform terrain slides), so no track is
+    # requested: the vehicle flies to the candidate's ground point and maps there, even with
+    # the tracker silent; an ordinary candidate is still tracked by its own box
     r = Scenario(M.MissionConfig(**FAST))
-    whole = M.CandidateInfo(id=3, class_id=PAVED, area_px=250_000, area_m2=900.0, centroid_px=np.array([600.0, 200.0]),
-                            bbox_xywh=np.array([0, 0, 640, 480]), offset_m=np.zeros(2))
-    r.periodic[0] = lambda q: candidates(q.t, [whole])
+    r.track_state = None  # no track ever arrives
+    r.periodic[0] = lambda q: candidates(q.t, [M.CandidateInfo(
+        id=3, class_id=PAVED, area_px=250_000, area_m2=900.0, centroid_px=np.array([320.0, 240.0]),
+        bbox_xywh=np.array([0, 0, 640, 480]), offset_m=cam_offset(q, q.target))])
     r.to_phase(M.APPROACH)
-    req = r.of(M.RequestTrack)[-1]
-    x, y, w, h = req.bbox_xywh
-    assert (w, h) == pytest.approx((0.33 * 640, 0.33 * 480)) and x + w == pytest.approx(640.0), req.bbox_xywh
-    assert y + h / 2 == pytest.approx(200.0) and req.candidate_id == 3
+    assert not r.of(M.RequestTrack), "a track was requested for an area filling the view"
+    r.run_until(lambda q: q.phase != M.APPROACH, max_s=90, what="leaving APPROACH")
+    assert r.phase == M.MAP, f"{r.phase}: {r.mission.reason}"
+    assert np.linalg.norm(r.vehicle.pos[:2] - r.target) < 1.0, "mapped over the candidate's ground point"
     r = Scenario(M.MissionConfig(**FAST))
     r.to_phase(M.APPROACH)
     assert list(r.of(M.RequestTrack)[-1].bbox_xywh) == [300, 220, 40, 40]
