@@ -625,14 +625,17 @@ class SiamTracker:
         if frame.shape[:2] != self._hw:
             raise InvalidFrameError(f"frame size {frame.shape[:2]} differs from the init frame {self._hw}")
         self._frame_index += 1
-        self._labels = labels if labels is not None and self._class_index is not None else None
+        # the class check only when it is on: off (the default) it costs nothing per frame
+        on = labels is not None and self._class_index is not None and self.cfg.min_class_fraction > 0
+        self._labels = labels if on else None
         if self._state == TRACKING:
             return self._track_step(frame, K, altitude_m)
         return self._reacquire(frame, candidates, K, altitude_m)
 
-    def class_fraction(self, bbox_xywh: Sequence[float]) -> float | None:
-        """Share of the target's class in the central half (w/2 x h/2) of bbox_xywh (frame px)
-        in the labels given to this track() call; None without labels or a class. The central
+    def class_fraction(self, center: np.ndarray, size: np.ndarray) -> float | None:
+        """Share of the target's class in the central half (w/2 x h/2) of the box at center with
+        size (w, h) (frame px) in the labels given to this track() call; None without labels, a
+        class or the check (min_class_fraction 0). The central
         half lies inside a compact area at any rotation (the whole axis-aligned box of a square
         pad turned 23 deg is 58% pad)."""
         lab = self._labels
@@ -643,8 +646,8 @@ class SiamTracker:
             return None
         hgt, wid = self._hw
         sy, sx = lab.shape[0] / hgt, lab.shape[1] / wid
-        x, y, w, h = bbox_xywh
-        x, y, w, h = x + w / 4, y + h / 4, w / 2, h / 2
+        w, h = size[0] / 2, size[1] / 2
+        x, y = center[0] - w / 2, center[1] - h / 2
         x0, x1 = int(np.clip(math.floor(x * sx), 0, lab.shape[1] - 1)), int(np.clip(math.ceil((x + w) * sx), 1, lab.shape[1]))
         y0, y1 = int(np.clip(math.floor(y * sy), 0, lab.shape[0] - 1)), int(np.clip(math.ceil((y + h) * sy), 1, lab.shape[0]))
         win = lab[y0:max(y1, y0 + 1), x0:max(x1, x0 + 1)]
@@ -692,7 +695,7 @@ class SiamTracker:
         raw = float(score[idx])
         res = TrackResult(state=TRACKING, frame_index=self._frame_index, score=raw)
         center, size = self._decode(out, idx)
-        frac = self.class_fraction((center[0] - size[0] / 2, center[1] - size[1] / 2, size[0], size[1]))
+        frac = self.class_fraction(center, size)
         res.class_fraction = frac
         wrong_class = frac is not None and frac < c.min_class_fraction
         if raw < c.lost_score or wrong_class:  # not confident: hold the last position
@@ -805,7 +808,7 @@ class SiamTracker:
             sim = float(out["score"][idx])
             res.score = sim
             center, size = self._decode(out, idx)
-            frac = self.class_fraction((center[0] - size[0] / 2, center[1] - size[1] / 2, size[0], size[1]))
+            frac = self.class_fraction(center, size)
             res.class_fraction = frac
             ok = sim >= c.reacq_local_score and (frac is None or frac >= c.min_class_fraction)
             self._local_hits = self._local_hits + 1 if ok else 0
