@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +56,9 @@ class SegmentationConfig(StrictModel):
     # pixels): at 512x1024 the connected regions cost 4-11 ms, a quarter of the inference;
     # the simulator's 424x240 frames are under it
     candidates_max_pixels: int = Field(131_072, ge=1024)
+    # candidate sets kept so that a track request naming (seq, id) finds its region: 30 frames
+    # is 3 s of segmentation at 10 Hz, far above the request's round trip
+    candidates_history: int = Field(30, ge=1, le=1000)
 
 
 class TrackerSettings(StrictModel):
@@ -89,6 +93,55 @@ class VisionConfig(ServiceConfig):
     # attitude, tracks carry the tilt-free ground offset (ground_offset_map_m); None: they do not
     calibration: str | None = None
     attitude_max_gap_s: float = Field(0.2, gt=0)  # telemetry this far from a frame's stamp is not used
+
+
+def _iou(a, b) -> float:
+    ax, ay, aw, ah = (float(v) for v in a)
+    bx, by, bw, bh = (float(v) for v in b)
+    iw = max(0.0, min(ax + aw, bx + bw) - max(ax, bx))
+    ih = max(0.0, min(ay + ah, by + bh) - max(ay, by))
+    inter = iw * ih
+    union = aw * ah + bw * bh - inter
+    return inter / union if union > 0 else 0.0
+
+
+class CandidateHistory:
+    """The candidate sets of the last few segmented frames, by frame seq.
+
+    Candidate ids are ranks within one frame: id 0 of the next frame can be another region. A
+    track request names (seq, id) from the candidates the requester saw; `resolve` finds that
+    region and, when newer candidates exist, the same region in the newest frame (same class,
+    best box overlap), so tracking starts on where the region is now.
+    """
+
+    def __init__(self, size: int, min_iou: float = 0.3):
+        self._sets: deque[tuple[int, list[Candidate]]] = deque(maxlen=size)
+        self.min_iou = min_iou
+
+    def add(self, seq: int, cands: list[Candidate]) -> None:
+        self._sets.append((seq, cands))
+
+    def resolve(self, seq: int | None, cand_id: int) -> tuple[Candidate | None, str]:
+        """(candidate, how): how is "current" (named in the newest set), "matched" (found in an
+        older set and in the newest by overlap), "old_box" (older set only: its box as it was),
+        or, with None, "stale_candidates" (that seq is no longer held) / "unknown_target"."""
+        if not self._sets:
+            return None, "unknown_target"
+        newest_seq, newest = self._sets[-1]
+        if seq is None or seq == newest_seq:  # no seq: the newest set, as a requester without one meant
+            c = next((c for c in newest if c.id == cand_id), None)
+            return (c, "current") if c is not None else (None, "unknown_target")
+        old = next((cs for s, cs in self._sets if s == seq), None)
+        if old is None:
+            return None, "stale_candidates"
+        c = next((c for c in old if c.id == cand_id), None)
+        if c is None:
+            return None, "unknown_target"
+        same = [(n, _iou(c.bbox_xywh, n.bbox_xywh)) for n in newest if n.class_index == c.class_index]
+        best = max(same, key=lambda t: t[1], default=(None, 0.0))
+        if best[0] is not None and best[1] >= self.min_iou:
+            return best[0], "matched"
+        return c, "old_box"
 
 
 def candidate_message(c: Candidate) -> msg.Candidate:
@@ -173,6 +226,7 @@ class VisionService(Service):
         bus.subscribe(MAPPING_ODOMETRY, self.odometry.put)
         self.last_candidates: msg.Candidates | None = None
         self._cand_objs: list[Candidate] = []
+        self._cand_history = CandidateHistory(cfg.segmentation.candidates_history)
         self._labels: np.ndarray | None = None  # the newest segmentation (tracker class check)
         self._labels_t = 0.0
         self._last_seg_t = 0.0
@@ -259,6 +313,7 @@ class VisionService(Service):
                                    min_area_px=sc.min_area_px, max_candidates=sc.max_candidates,
                                    max_pixels=sc.candidates_max_pixels)
         self._cand_objs = cands
+        self._cand_history.add(frame.seq, cands)
         self._labels, self._labels_t = labels, time.monotonic()
         self.last_candidates = msg.Candidates(stamp_ns=frame.stamp_ns, seq=frame.seq, width=frame.info.width,
                                               height=frame.info.height, altitude_m=alt,
@@ -281,31 +336,32 @@ class VisionService(Service):
             log.info("track request %d from %s: candidate %s box %s", req.request_id, req.source,
                      req.candidate_id, None if req.bbox_xywh is None else req.bbox_xywh.tolist())
 
-    def _request_box(self, req: msg.TrackRequest) -> np.ndarray | None:
+    def _request_target(self, req: msg.TrackRequest) -> tuple[np.ndarray, int | None] | None:
+        """The box to start on and the target's class, or None (dropped and counted)."""
         if req.bbox_xywh is not None:
-            return np.asarray(req.bbox_xywh, float)
-        cands = self.last_candidates
-        if cands is None or req.candidate_id is None:
+            return np.asarray(req.bbox_xywh, float), None
+        if req.candidate_id is None:
+            self.stats.drop("track_request_unknown_target", f"request {req.request_id}: neither box nor id")
             return None
-        if req.candidates_seq is not None and req.candidates_seq != cands.seq:
-            # ids are per frame; an old id is looked up by nothing else than its frame
-            self.stats.drop("track_request_stale_candidates", f"request {req.request_id}: seq {req.candidates_seq}")
-        for c in cands.candidates:
-            if c.id == req.candidate_id:
-                return c.bbox_xywh.astype(float)
-        return None
+        found, how = self._cand_history.resolve(req.candidates_seq, req.candidate_id)
+        if found is None:
+            self.stats.drop(f"track_request_{how}", f"request {req.request_id}: candidate {req.candidate_id} "
+                            f"of seq {req.candidates_seq}")
+            return None
+        if how != "current":
+            self.stats.count(f"track_request_{how}")
+        return np.asarray(found.bbox_xywh, float), found.class_index
 
     def _track(self, frame: Frame) -> None:
         req = self.track_request
         alt = self.altitude_m()
         K = frame.info.K
         if not self._initialised:
-            box = self._request_box(req)
-            if box is None:
-                self.stats.drop("track_request_unknown_target", f"request {req.request_id}")
+            target = self._request_target(req)
+            if target is None:
                 self.track_request = None
                 return
-            cls = next((c.class_index for c in self._cand_objs if c.id == req.candidate_id), None)
+            box, cls = target
             res = self.tracker.init(frame.image_rgb, box, class_index=cls, altitude_m=alt, K=K)
             self._initialised = True
         else:

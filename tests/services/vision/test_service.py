@@ -188,3 +188,97 @@ def test_track_request_follows_the_area_and_reports_lost(tmp_path, client_settin
     finally:
         svc.request_stop()
         th.join(timeout=5)
+
+
+def test_track_request_names_the_region_of_its_own_frame(tmp_path, client_settings):
+    """Candidate ids are ranks within one frame. A request naming (seq, id) of an older frame
+    starts on that region as it is now, not on whatever holds the same id in the newest frame."""
+    from shared_schema.keys import FLIGHT_TRACK_REQUEST, VISION_TRACK
+
+    model = bright_is_paved_model(tmp_path / "toy.onnx", H, W)
+    cfg = VisionConfig(vehicle_id="v3", zenoh=client_settings,
+                       segmentation={"model": str(model), "intra_op_threads": 1, "min_area_px": 50,
+                                     "rate_hz_while_tracking": 5.0},
+                       tracker={"options": {"backend": "correlation", "lost_frames": 3}}, preview={"rate_hz": 0.0})
+    svc = VisionService(cfg)
+    th = threading.Thread(target=svc.run, daemon=True)
+    th.start()
+    rng = np.random.default_rng(1)
+    small_tex = rng.integers(150, 255, (20, 20, 3), dtype=np.uint8)
+    big_tex = rng.integers(150, 255, (34, 34, 3), dtype=np.uint8)
+
+    def frame(seq, pads):
+        img = np.full((H, W, 3), (40, 90, 40), np.uint8)
+        img += rng.integers(0, 20, img.shape, dtype=np.uint8)
+        for tex, x0, y0 in pads:
+            img[y0:y0 + tex.shape[0], x0:x0 + tex.shape[1]] = tex
+        return m.CameraImage(stamp_ns=10_000_000 * seq, seq=seq, encoding="rgb8", data=img, jpeg=None,
+                             info=m.CameraInfo(W, H, K, np.zeros(5)))
+
+    def paved(c):
+        return [x for x in c.candidates if x.class_id == PAVED]
+
+    try:
+        with open_session(client_settings) as s:
+            bus = Bus(s, Keys("v3"))
+            cands, tracks = Fifo(100), Fifo(1000)
+            bus.subscribe(VISION_CANDIDATES, cands.put)
+            bus.subscribe(VISION_TRACK, tracks.put)
+            pub, req = bus.publisher(CAMERA_IMAGE), bus.publisher(FLIGHT_TRACK_REQUEST)
+            first = None
+            deadline = time.monotonic() + 20
+            while first is None and time.monotonic() < deadline:  # only the small pad in view
+                pub.put(frame(1, [(small_tex, 10, 10)]))
+                first = cands.take(0.5)
+            assert first is not None, "service never answered"
+            (small,) = paved(first)
+            # the next frame: the small pad moved 2 px, a larger pad came into view and ranks first
+            pub.put(frame(2, [(small_tex, 12, 12), (big_tex, 80, 40)]))
+            second = cands.take(5.0)
+            while second is not None and second.seq != 2:
+                second = cands.take(5.0)
+            assert second is not None
+            same_id = next(x for x in second.candidates if x.id == small.id)
+            assert same_id.bbox_xywh[0] > 60, "precondition: the id now names the other pad"
+            req.put(m.TrackRequest(stamp_ns=1, request_id=9, source="test", candidates_seq=first.seq,
+                                   candidate_id=small.id, bbox_xywh=None))
+            time.sleep(0.3)
+            centres = []
+            for k in range(3, 15):  # both pads in view; the small one drifts 1 px per frame
+                x0 = 12 + k
+                pub.put(frame(k, [(small_tex, x0, 12), (big_tex, 80, 40)]))
+                t = tracks.take(2.0)
+                assert t is not None, f"no track for frame {k}"
+                assert t.request_id == 9 and t.state == "TRACKING", (k, t.state)
+                cx = t.offset_px[0] + K[0, 2]
+                centres.append(cx - (x0 + 10))
+                time.sleep(0.02)
+            assert max(abs(e) for e in centres) <= 3.0, f"not on the small pad: x errors {centres}"
+    finally:
+        svc.request_stop()
+        th.join(timeout=5)
+    assert svc.stats.counters.get("track_request_matched", 0) == 1, svc.stats.snapshot()
+
+
+def test_candidate_history_resolves_by_frame():
+    from services.vision.candidates import Candidate
+    from services.vision.service import CandidateHistory
+
+    def cand(i, cls, x, y, side=20):
+        return Candidate(id=i, class_index=cls, class_name="", area_px=side * side, area_m2=None,
+                         centroid_px=(x + side / 2, y + side / 2), bbox_xywh=(x, y, side, side),
+                         rotated_rect=((x + side / 2, y + side / 2), (side, side), 0.0), compactness=1.0, score=1.0)
+
+    h = CandidateHistory(2)
+    assert h.resolve(1, 0) == (None, "unknown_target")
+    h.add(1, [cand(0, PAVED, 10, 10), cand(1, GRASS, 60, 10)])
+    assert h.resolve(1, 1)[0].class_index == GRASS
+    h.add(2, [cand(0, GRASS, 62, 12), cand(1, PAVED, 13, 11)])
+    c, how = h.resolve(1, 0)  # the paved pad of frame 1 is id 1 in frame 2
+    assert how == "matched" and c.id == 1 and c.bbox_xywh == (13, 11, 20, 20)
+    h.add(3, [cand(0, GRASS, 62, 12)])  # the pad left the view: frame 2's box as it was
+    c, how = h.resolve(2, 1)
+    assert how == "old_box" and c.bbox_xywh == (13, 11, 20, 20)
+    assert h.resolve(1, 0) == (None, "stale_candidates")  # only 2 sets held
+    assert h.resolve(3, 5) == (None, "unknown_target")
+    assert h.resolve(None, 0)[0].class_index == GRASS  # no seq: the newest set
