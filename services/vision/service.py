@@ -337,20 +337,27 @@ class VisionService(Service):
                      req.candidate_id, None if req.bbox_xywh is None else req.bbox_xywh.tolist())
 
     def _request_target(self, req: msg.TrackRequest) -> tuple[np.ndarray, int | None] | None:
-        """The box to start on and the target's class, or None (dropped and counted)."""
+        """The box to start on and the target's class (None: unknown), or None (dropped, counted).
+
+        A candidate (seq, id) comes first: its region as it is in the newest candidates, with its
+        class for the tracker's class check. The request's box is the fallback (the candidates of
+        that seq no longer held), and the whole request when it names no candidate (an operator's
+        box)."""
+        if req.candidate_id is not None:
+            found, how = self._cand_history.resolve(req.candidates_seq, req.candidate_id)
+            if found is not None:
+                if how != "current":
+                    self.stats.count(f"track_request_{how}")
+                return np.asarray(found.bbox_xywh, float), found.class_index
+            detail = f"request {req.request_id}: candidate {req.candidate_id} of seq {req.candidates_seq}"
+            if req.bbox_xywh is None:
+                self.stats.drop(f"track_request_{how}", detail)
+                return None
+            self.stats.drop(f"track_request_box_only_{how}", detail + " (its box, no class)")
         if req.bbox_xywh is not None:
             return np.asarray(req.bbox_xywh, float), None
-        if req.candidate_id is None:
-            self.stats.drop("track_request_unknown_target", f"request {req.request_id}: neither box nor id")
-            return None
-        found, how = self._cand_history.resolve(req.candidates_seq, req.candidate_id)
-        if found is None:
-            self.stats.drop(f"track_request_{how}", f"request {req.request_id}: candidate {req.candidate_id} "
-                            f"of seq {req.candidates_seq}")
-            return None
-        if how != "current":
-            self.stats.count(f"track_request_{how}")
-        return np.asarray(found.bbox_xywh, float), found.class_index
+        self.stats.drop("track_request_unknown_target", f"request {req.request_id}: neither box nor id")
+        return None
 
     def _track(self, frame: Frame) -> None:
         req = self.track_request

@@ -576,6 +576,11 @@ class SiamTracker:
         self._state = IDLE
         self._kernel = None
 
+    @property
+    def class_index(self) -> int | None:
+        """The target's terrain class given at init (None: unknown; no class check)."""
+        return self._class_index
+
     def init(self, frame_rgb: np.ndarray, bbox_xywh: Sequence[float], class_index: int | None = None,
              altitude_m: float | None = None, K: np.ndarray | None = None) -> TrackResult:
         """Start tracking the area in bbox_xywh (requested by the flight service / operator).

@@ -121,18 +121,25 @@ def test_missing_or_mismatched_model_stops_start(tmp_path, router_endpoint, subp
         assert needle in r.stderr, r.stderr[-2000:]
 
 
-def test_track_request_follows_the_area_and_reports_lost(tmp_path, client_settings):
-    """Tracking through the service (correlation backend: the logic, not the learned model)."""
-    from shared_schema.keys import FLIGHT_TRACK_REQUEST, VISION_TRACK
-
+def _tracking_vision(tmp_path, client_settings, vehicle_id):
+    """A running vision service with the toy segmenter and the correlation tracker (the logic,
+    not the learned model); the caller stops it."""
     model = bright_is_paved_model(tmp_path / "toy.onnx", H, W)
-    cfg = VisionConfig(vehicle_id="v2", zenoh=client_settings,
+    cfg = VisionConfig(vehicle_id=vehicle_id, zenoh=client_settings,
                        segmentation={"model": str(model), "intra_op_threads": 1, "min_area_px": 50,
                                      "rate_hz_while_tracking": 5.0},
                        tracker={"options": {"backend": "correlation", "lost_frames": 3}}, preview={"rate_hz": 0.0})
     svc = VisionService(cfg)
     th = threading.Thread(target=svc.run, daemon=True)
     th.start()
+    return svc, th
+
+
+def test_track_request_follows_the_area_and_reports_lost(tmp_path, client_settings):
+    """Tracking through the service (correlation backend: the logic, not the learned model)."""
+    from shared_schema.keys import FLIGHT_TRACK_REQUEST, VISION_TRACK
+
+    svc, th = _tracking_vision(tmp_path, client_settings, "v2")
     keys = Keys("v2")
     rng = np.random.default_rng(0)
     texture = rng.integers(150, 255, (24, 24, 3), dtype=np.uint8)  # a textured pad, so correlation has something to hold
@@ -190,19 +197,15 @@ def test_track_request_follows_the_area_and_reports_lost(tmp_path, client_settin
         th.join(timeout=5)
 
 
-def test_track_request_names_the_region_of_its_own_frame(tmp_path, client_settings):
+@pytest.mark.parametrize("with_box", [False, True], ids=["id", "id_and_box"])
+def test_track_request_names_the_region_of_its_own_frame(tmp_path, client_settings, with_box):
     """Candidate ids are ranks within one frame. A request naming (seq, id) of an older frame
-    starts on that region as it is now, not on whatever holds the same id in the newest frame."""
+    starts on that region as it is now, not on whatever holds the same id in the newest frame.
+    The flight service sends the candidate's box too: the candidate still comes first, so the
+    tracker gets its class (for the class check)."""
     from shared_schema.keys import FLIGHT_TRACK_REQUEST, VISION_TRACK
 
-    model = bright_is_paved_model(tmp_path / "toy.onnx", H, W)
-    cfg = VisionConfig(vehicle_id="v3", zenoh=client_settings,
-                       segmentation={"model": str(model), "intra_op_threads": 1, "min_area_px": 50,
-                                     "rate_hz_while_tracking": 5.0},
-                       tracker={"options": {"backend": "correlation", "lost_frames": 3}}, preview={"rate_hz": 0.0})
-    svc = VisionService(cfg)
-    th = threading.Thread(target=svc.run, daemon=True)
-    th.start()
+    svc, th = _tracking_vision(tmp_path, client_settings, "v3")
     rng = np.random.default_rng(1)
     small_tex = rng.integers(150, 255, (20, 20, 3), dtype=np.uint8)
     big_tex = rng.integers(150, 255, (34, 34, 3), dtype=np.uint8)
@@ -241,7 +244,8 @@ def test_track_request_names_the_region_of_its_own_frame(tmp_path, client_settin
             same_id = next(x for x in second.candidates if x.id == small.id)
             assert same_id.bbox_xywh[0] > 60, "precondition: the id now names the other pad"
             req.put(m.TrackRequest(stamp_ns=1, request_id=9, source="test", candidates_seq=first.seq,
-                                   candidate_id=small.id, bbox_xywh=None))
+                                   candidate_id=small.id,
+                                   bbox_xywh=np.asarray(small.bbox_xywh, float) if with_box else None))
             time.sleep(0.3)
             centres = []
             for k in range(3, 15):  # both pads in view; the small one drifts 1 px per frame
@@ -258,6 +262,7 @@ def test_track_request_names_the_region_of_its_own_frame(tmp_path, client_settin
         svc.request_stop()
         th.join(timeout=5)
     assert svc.stats.counters.get("track_request_matched", 0) == 1, svc.stats.snapshot()
+    assert svc.tracker.class_index == PAVED
 
 
 def test_candidate_history_resolves_by_frame():
