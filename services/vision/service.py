@@ -71,9 +71,8 @@ class TrackerSettings(StrictModel):
     # lost_score: the shipped model's peak score is ~0.98 on the target and ~0.75 without it
     # (validation pairs, model card), so a frame below 0.85 is not confident
     options: dict[str, Any] = Field(default_factory=lambda: {"lost_score": 0.85})
-    # the class check (TrackerConfig.min_class_fraction) reads the newest segmentation labels
-    # (segmentation.rate_hz_while_tracking, 2 Hz) while they are at most this old; 0: no check
-    labels_max_age_s: float = Field(1.0, ge=0.0)
+    # the class check (TrackerConfig.min_class_fraction) reads the labels of the frames that are
+    # segmented while tracking (segmentation.rate_hz_while_tracking, 2 Hz)
 
 
 class PreviewConfig(StrictModel):
@@ -227,8 +226,6 @@ class VisionService(Service):
         self.last_candidates: msg.Candidates | None = None
         self._cand_objs: list[Candidate] = []
         self._cand_history = CandidateHistory(cfg.segmentation.candidates_history)
-        self._labels: np.ndarray | None = None  # the newest segmentation (tracker class check)
-        self._labels_t = 0.0
         self._last_seg_t = 0.0
         self._next_preview = 0.0
         self._reported_frame_drops = 0
@@ -290,7 +287,7 @@ class VisionService(Service):
             labels = self._segment(frame)
             self._last_seg_t = now
         if tracking:
-            self._track(frame)
+            self._track(frame, labels)  # labels of this frame, or None when segmentation was not due
         if labels is not None and self.config.preview.rate_hz > 0 and now >= self._next_preview:
             self._preview(frame, labels)
             self._next_preview = now + 1.0 / self.config.preview.rate_hz
@@ -314,7 +311,6 @@ class VisionService(Service):
                                    max_pixels=sc.candidates_max_pixels)
         self._cand_objs = cands
         self._cand_history.add(frame.seq, cands)
-        self._labels, self._labels_t = labels, time.monotonic()
         self.last_candidates = msg.Candidates(stamp_ns=frame.stamp_ns, seq=frame.seq, width=frame.info.width,
                                               height=frame.info.height, altitude_m=alt,
                                               candidates=[candidate_message(c) for c in cands])
@@ -359,7 +355,7 @@ class VisionService(Service):
         self.stats.drop("track_request_unknown_target", f"request {req.request_id}: neither box nor id")
         return None
 
-    def _track(self, frame: Frame) -> None:
+    def _track(self, frame: Frame, labels: np.ndarray | None) -> None:
         req = self.track_request
         alt = self.altitude_m()
         K = frame.info.K
@@ -372,10 +368,7 @@ class VisionService(Service):
             res = self.tracker.init(frame.image_rgb, box, class_index=cls, altitude_m=alt, K=K)
             self._initialised = True
         else:
-            age = time.monotonic() - self._labels_t
-            fresh = self._labels is not None and age <= self.config.tracker.labels_max_age_s
-            res = self.tracker.track(frame.image_rgb, candidates=self._cand_objs, K=K, altitude_m=alt,
-                                     labels=self._labels if fresh else None)
+            res = self.tracker.track(frame.image_rgb, candidates=self._cand_objs, K=K, altitude_m=alt, labels=labels)
         self.last_track = track_message(res, frame, req.request_id, self.ground_offset(res, frame, alt))
         self.pub_track.put(self.last_track)
         self.stats.count("tracks")

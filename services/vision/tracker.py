@@ -20,9 +20,10 @@ Steps of one tracking frame (:meth:`SiamTracker._track_step`):
 4. warp that cell's mask into the image, threshold, take the largest contour, its
    ``minAreaRect`` and its simplified outline;
 5. state: a raw score under ``lost_score``, or (class check, when ``track`` is given the
-   segmentation's labels and init a class) a box holding less than ``min_class_fraction`` of
-   the target's class, holds the last position and marks the frame not confident;
-   ``lost_frames`` such frames in a row, or the box leaving the image (visible fraction under
+   segmentation's labels of the frame and init a class) a box holding less than
+   ``min_class_fraction`` of the target's class, holds the last position and marks the frame
+   not confident; ``lost_frames`` low-score frames in a row, ``class_lost_checks`` labelled
+   frames of the wrong class in a row, or the box leaving the image (visible fraction under
    ``min_visible_fraction``), give ``LOST``: no box is published. The class check is there
    because the score alone does not drop when the target is gone (the shipped model scored
    ~0.97 on plain grass after a paved pad left the view).
@@ -460,17 +461,17 @@ class TrackerConfig:
     lost_frames: int = 5  # this many not-confident frames in a row -> LOST
     min_visible_fraction: float = 0.3  # box fraction inside the image below this -> LOST (left the view)
     min_size_px: float = 4.0
-    # class check, when init gave a class and track() gets the segmentation's labels: a frame
-    # whose tracked box's central half holds less than this share of the target's class is
-    # not confident
-    # (the shipped model kept a score of ~0.97 on plain grass after a paved pad left the view,
-    # SiamMask's known failure: its score does not drop when the target is gone)
-    # Off by default (0): in closed-loop flights with 0.5 the track flapped LOST/re-acquired 16-29
-    # times per approach (default 102, random 106; some right after init at 0%, which points at
-    # the request's class coming from a newer frame's candidate of the same id), so it is not on
-    # until that is understood. 0.25 keeps a road crossing its box at 45 deg (~0.3-0.4 of the
-    # central half); a target that is gone leaves ~0.0.
+    # class check, when init gave a class and track() gets the segmentation's labels of that
+    # frame: a frame whose tracked box's central half holds less than this share of the
+    # target's class is not confident (position held), and `class_lost_checks` such labelled
+    # frames in a row -> LOST. (The shipped model kept a score of ~0.97 on plain grass after a
+    # paved pad left the view, SiamMask's known failure: its score does not drop when the
+    # target is gone.) The labels must be of the tracked frame: the vision service segments
+    # at 2 Hz while tracking, and labels 0.5 s old put a 54 px wide road beside its box during
+    # an approach (0% in the first closed loops). 0.25 keeps a road crossing its box at 45 deg
+    # (~0.3-0.4 of the central half); a target that is gone leaves ~0.0. 0 turns it off.
     min_class_fraction: float = 0.0
+    class_lost_checks: int = 2
     # re-acquisition while LOST
     reacq_min_score: float = 0.5  # appearance: correlation peak on the candidate's crop
     reacq_max_size_ratio: float = 2.0  # candidate area vs expected target area, either way
@@ -489,6 +490,8 @@ class TrackerConfig:
             raise ValueError("tracker backend 'onnx' needs template_model and search_model")
         if not 0.0 <= self.window_influence <= 1.0 or not 0.0 < self.lost_score < 1.0 or self.lost_frames < 1:
             raise ValueError("window_influence in [0, 1], lost_score in (0, 1) and lost_frames >= 1 required")
+        if not 0.0 <= self.min_class_fraction <= 1.0 or self.class_lost_checks < 1:
+            raise ValueError("min_class_fraction in [0, 1] and class_lost_checks >= 1 required")
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> TrackerConfig:
@@ -605,6 +608,7 @@ class SiamTracker:
         self._kernel = self.backend.template(crop, (w * t / s_z, h * t / s_z))
         self._state = TRACKING
         self._frames_low = 0
+        self._class_fails = 0
         self._local_hits = 0
         self._frame_index = 0
         res = TrackResult(state=TRACKING, frame_index=0, score=1.0, bbox_xywh=(x, y, w, h), confident=True)
@@ -619,8 +623,8 @@ class SiamTracker:
         frame_rgb: uint8 (H, W, 3) RGB, the size of the init frame. candidates: segmentation candidates of
         this frame (objects with class_index, area_px, bbox_xywh, id; e.g. services.vision.candidates.Candidate),
         used only while LOST. K: float (3, 3) intrinsics (px). altitude_m: camera height above ground (m).
-        labels: the segmentation's class image of this (or a recent) frame, any resolution (scaled
-        to the frame), for the class check (TrackerConfig.min_class_fraction); None: no check.
+        labels: the segmentation's class image of this frame (not an older one: the target moves
+        in the image), any resolution (scaled to the frame), for the class check (TrackerConfig.min_class_fraction); None: no check.
         Returns the frame's TrackResult; IDLE (nothing) before init. Raises InvalidFrameError for a frame
         that is not an RGB uint8 image of the init size.
         """
@@ -700,16 +704,19 @@ class SiamTracker:
         raw = float(score[idx])
         res = TrackResult(state=TRACKING, frame_index=self._frame_index, score=raw)
         center, size = self._decode(out, idx)
-        frac = self.class_fraction(center, size)
+        frac = self.class_fraction(center, size)  # None unless this frame came with labels
         res.class_fraction = frac
         wrong_class = frac is not None and frac < c.min_class_fraction
+        if frac is not None:
+            self._class_fails = self._class_fails + 1 if wrong_class else 0
+            if self._class_fails >= c.class_lost_checks:
+                return self._go_lost(res, f"the tracked box is {frac:.0%} the target's class in "
+                                          f"{self._class_fails} segmented frames in a row")
         if raw < c.lost_score or wrong_class:  # not confident: hold the last position
-            self._frames_low += 1
+            self._frames_low += raw < c.lost_score
             res.frames_low = self._frames_low
             if self._frames_low >= c.lost_frames:
-                why = (f"the tracked box is {frac:.0%} the target's class" if wrong_class
-                       else f"score under {c.lost_score}")
-                return self._go_lost(res, f"{why} for {self._frames_low} frames")
+                return self._go_lost(res, f"score under {c.lost_score} for {self._frames_low} frames")
             res.bbox_xywh = self._bbox()
             self._fill_servo(res, self._center, K, altitude_m)
             return res
@@ -815,16 +822,20 @@ class SiamTracker:
             center, size = self._decode(out, idx)
             frac = self.class_fraction(center, size)
             res.class_fraction = frac
-            ok = sim >= c.reacq_local_score and (frac is None or frac >= c.min_class_fraction)
+            # with the class check on, the area is re-acquired only on a segmented frame that
+            # shows its class there (the frames between count for the appearance alone)
+            class_ok = frac >= c.min_class_fraction if frac is not None else \
+                (self._class_index is None or c.min_class_fraction <= 0)
+            ok = sim >= c.reacq_local_score and (class_ok or frac is None)
             self._local_hits = self._local_hits + 1 if ok else 0
-            if self._local_hits >= c.reacq_local_frames:
+            if self._local_hits >= c.reacq_local_frames and class_ok:
                 self._center, self._size = center, np.maximum(size, c.min_size_px)
                 return self._reacquired(res, out, idx, sim, K, altitude_m)
         return res
 
     def _reacquired(self, res: TrackResult, out: dict[str, Any], idx: tuple[int, int], sim: float,
                     K: np.ndarray | None, altitude_m: float | None) -> TrackResult:
-        self._state, self._frames_low, self._local_hits = TRACKING, 0, 0
+        self._state, self._frames_low, self._local_hits, self._class_fails = TRACKING, 0, 0, 0
         res.state, res.reacquired, res.confident, res.score, res.lost_reason = TRACKING, True, True, sim, None
         res.bbox_xywh = self._bbox()
         self._fill_mask(res, out, idx)

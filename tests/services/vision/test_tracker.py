@@ -253,19 +253,22 @@ def test_onnx_contract_checked(exported, tmp_path):
 
 
 def test_class_check_loses_a_target_whose_box_is_not_its_class():
-    # the same frames twice: labels that put the target's class under it keep TRACKING; labels
-    # (at half resolution: they are scaled to the frame) calling it grass give LOST after
-    # lost_frames frames, however good the appearance score; no labels: no check
+    # the same frames: labels that put the target's class under it keep TRACKING; labels (at
+    # half resolution: they are scaled to the frame) calling it grass give LOST at the
+    # class_lost_checks-th labelled frame, however good the appearance score, whether every
+    # frame is segmented or every 4th (the service segments at 2 Hz while tracking); a labelled
+    # frame of the wrong class holds the position, the unlabelled ones after it do not; no
+    # labels: no check
     frames, boxes, masks = make_frames(20, (240, 320), (40, 48), (90.0, 100.0), (2.0, 1.0), seed=7)
-    n_lost = 3
+    n_checks = 2
     right = np.where(masks[:, ::2, ::2].astype(bool), PAVED, GRASS).astype(np.uint8)
     wrong = np.full_like(right, GRASS)
-    for labels, expect in ((right, TRACKING), (None, TRACKING), (wrong, LOST)):
-        tr = corr_tracker(lost_frames=n_lost, reacq_local=True, min_class_fraction=0.25)
+    for labels, every, expect in ((right, 1, TRACKING), (None, 1, TRACKING), (wrong, 1, LOST), (wrong, 4, LOST)):
+        tr = corr_tracker(lost_frames=3, reacq_local=True, min_class_fraction=0.25, class_lost_checks=n_checks)
         tr.init(frames[0], boxes[0], class_index=PAVED)
         results = []
         for k in range(1, 20):
-            r = tr.track(frames[k], labels=None if labels is None else labels[k])
+            r = tr.track(frames[k], labels=None if labels is None or k % every else labels[k])
             results.append(r)
             if labels is right:
                 assert r.confident and r.class_fraction > 0.9, f"frame {k}: {r.state} {r.score:.2f} {r.class_fraction}"
@@ -273,5 +276,8 @@ def test_class_check_loses_a_target_whose_box_is_not_its_class():
         assert states[-1] == expect, f"labels {'none' if labels is None else int(labels[0].max())}: {states}"
         if expect == LOST:
             k = states.index(LOST)
-            assert k + 1 == n_lost, f"LOST at frame {k + 1}, want {n_lost}"
+            assert k + 1 == every * n_checks, f"LOST at frame {k + 1}, want {every * n_checks} (every {every})"
             assert "class" in results[k].lost_reason and results[k].bbox_xywh is None, results[k]
+            if every > 1:  # frame 4 failed the check (held); 5-7 had no labels
+                assert not results[every - 1].confident and results[every - 1].state == TRACKING
+                assert all(r.confident for r in results[every:2 * every - 1]), states
