@@ -196,6 +196,11 @@ class MissionConfig:
     # terrain slides (evaluation random 118: every approach "drifted 20 m" within 6-12 s). The
     # vehicle flies to the candidate's ground point (fixed, from the autopilot's position) instead.
     approach_wide_fraction: float = 0.9
+    # the same for a candidate whose box spans this share of the frame one way: a strip crossing
+    # the view (a road, a yard's edge) has nothing along its length for a tracker to hold, and
+    # the track slid along it (evaluation random 106; default 102's edge-cut strip lost its
+    # score 4-8 times in an approach). > 1 turns it off
+    approach_strip_fraction: float = 0.9
     map_timeout_s: float = 60.0
     select_timeout_s: float = 30.0
     approval_timeout_s: float = 60.0
@@ -1294,17 +1299,25 @@ class Mission:
         self._approach_since = self.now_s
         self._approach_yaw = self._yaw()
         bbox = None if candidate is None or candidate.bbox_xywh is None else np.asarray(candidate.bbox_xywh, float)
-        self._approach_fixed = bbox is not None and self._cands is not None and ground_xy is not None and \
-            self._spans_frame(bbox, self._cands.width, self._cands.height)
+        span = None if bbox is None or self._cands is None or ground_xy is None else \
+            self._span(bbox, self._cands.width, self._cands.height)
+        self._approach_fixed = span is not None
         if self._approach_fixed:
-            self._notice("info", "the area fills the view: flying to its ground point without a track")
+            self._notice("info", f"the area {span}: flying to its ground point without a track")
             return
         self._emit(RequestTrack(self._request_id, None if candidate is None else candidate.id,
                                 None if self._cands is None else self._cands.seq, bbox))
 
-    def _spans_frame(self, bbox: np.ndarray, width: int, height: int) -> bool:
-        f = self.cfg.approach_wide_fraction
-        return bool(bbox[2] >= f * width and bbox[3] >= f * height)
+    def _span(self, bbox: np.ndarray, width: int, height: int) -> str | None:
+        """How the box crosses the frame when it is not worth tracking ("fills the view",
+        "crosses the view"), else None."""
+        c = self.cfg
+        fx, fy = bbox[2] / max(width, 1), bbox[3] / max(height, 1)
+        if fx >= c.approach_wide_fraction and fy >= c.approach_wide_fraction:
+            return "fills the view"
+        if max(fx, fy) >= c.approach_strip_fraction:
+            return "crosses the view"
+        return None
 
     def _rerequest(self) -> None:
         """Request the track again for the fresh candidate nearest the area being approached."""
@@ -1505,7 +1518,7 @@ class Mission:
     def _step_approach(self) -> None:
         c = self.cfg
         tr = self._track
-        if self._approach_fixed:  # the area fills the view: its ground point, no track
+        if self._approach_fixed:  # the area fills or crosses the view: its ground point, no track
             self._approach_to(self._target_ground_xy - self._pos()[:2])
             return
         if self._rerequest_pending:

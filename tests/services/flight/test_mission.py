@@ -680,18 +680,22 @@ def test_drift_counts_from_the_first_tracked_point_not_the_candidates_centroid()
     assert np.linalg.norm(r.vehicle.pos[:2] - r.target) < 1.5, "centred on the tracked point"
 
 
-def test_a_candidate_spanning_the_frame_is_approached_without_a_track():
-    # landable ground all round: the candidate's box is the whole 640 x 480 frame. Tracking it
-    # follows the image itself (and a patch of uniform terrain slides), so no track is
-    # requested: the vehicle flies to the candidate's ground point and maps there, even with
-    # the tracker silent; an ordinary candidate is still tracked by its own box
+@pytest.mark.parametrize("bbox", [[0, 0, 640, 480], [560, 0, 60, 480], [0, 400, 640, 60]],
+                         ids=["fills", "crosses_vertically", "crosses_horizontally"])
+def test_a_candidate_spanning_the_frame_is_approached_without_a_track(bbox):
+    # landable ground all round (the candidate's box is the whole 640 x 480 frame), or a strip
+    # crossing the view (a road): tracking the first follows the image itself, a patch of
+    # uniform terrain or a road slides, so no track is requested: the vehicle flies to the
+    # candidate's ground point and maps there, even with the tracker silent; an ordinary
+    # candidate is still tracked by its own box
     r = Scenario(M.MissionConfig(**FAST))
     r.track_state = None  # no track ever arrives
+    x, y, w, h = bbox
     r.periodic[0] = lambda q: candidates(q.t, [M.CandidateInfo(
-        id=3, class_id=PAVED, area_px=250_000, area_m2=900.0, centroid_px=np.array([320.0, 240.0]),
-        bbox_xywh=np.array([0, 0, 640, 480]), offset_m=cam_offset(q, q.target))])
+        id=3, class_id=PAVED, area_px=w * h, area_m2=900.0, centroid_px=np.array([x + w / 2, y + h / 2]),
+        bbox_xywh=np.array(bbox), offset_m=cam_offset(q, q.target))])
     r.to_phase(M.APPROACH)
-    assert not r.of(M.RequestTrack), "a track was requested for an area filling the view"
+    assert not r.of(M.RequestTrack), f"a track was requested for {bbox}"
     r.run_until(lambda q: q.phase != M.APPROACH, max_s=90, what="leaving APPROACH")
     assert r.phase == M.MAP, f"{r.phase}: {r.mission.reason}"
     assert np.linalg.norm(r.vehicle.pos[:2] - r.target) < 1.0, "mapped over the candidate's ground point"
