@@ -253,6 +253,7 @@ class CandidateEvaluation:
     n_points: np.ndarray  # (C,) int64 raw class points in the disc
     density_per_m2: np.ndarray  # (C,) float64
     sigma_z_m: np.ndarray  # (C,) float32 (NaN where not reached)
+    max_residual_m: np.ndarray  # (C,) float32 largest |distance| of a disc cell centroid from the LS plane
     inlier_ratio: np.ndarray  # (C,) float32
     alpha_rad: np.ndarray  # (C,) float32
     torque_nm: np.ndarray  # (C,) float32
@@ -358,14 +359,19 @@ def _stencil(radius_m: float, cell_m: float) -> np.ndarray:
     return np.stack([di[keep], dj[keep]], axis=1)
 
 
-def _gather(grid: _Grid, table: np.ndarray, ci: np.ndarray, cj: np.ndarray, stencil: np.ndarray) -> np.ndarray:
-    """table (nx*ny,) gathered at (ci, cj) + stencil -> (C, S); -1 / fill outside the grid."""
+def _gather_index(grid: _Grid, ci: np.ndarray, cj: np.ndarray, stencil: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(flat cell index (C, S), 0 outside the grid; inside (C, S)) of (ci, cj) + stencil."""
     gi = ci[:, None] + stencil[None, :, 0]
     gj = cj[:, None] + stencil[None, :, 1]
     inside = (gi >= 0) & (gi < grid.shape[0]) & (gj >= 0) & (gj < grid.shape[1])
-    flat = np.where(inside, gi * grid.shape[1] + gj, 0)
-    out = table[flat]
-    return out, inside
+    return np.where(inside, gi * grid.shape[1] + gj, 0), inside
+
+
+def _gather(grid: _Grid, table: np.ndarray, ci: np.ndarray, cj: np.ndarray, stencil: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """table (nx*ny,) gathered at (ci, cj) + stencil -> ((C, S) values, (C, S) inside); the
+    values outside the grid are table[0]: mask them with inside."""
+    flat, inside = _gather_index(grid, ci, cj, stencil)
+    return table[flat], inside
 
 
 @dataclass
@@ -399,8 +405,10 @@ class _MapGrids:
         cell_m grid; label 0 is an empty cell or one that differs by more than step_m from a
         4-neighbour (the band along a wall)."""
         if self._surfaces is None or self._surfaces[0] != (cell_m, step_m):
+            # the same extent as the main grid: at cell_m >= grid_cell_m it has no more cells than
+            # the main grid, which max_grid_cells already bounded (hence that bound here)
             g = _Grid.around(self.grid.origin, self.grid.origin + np.array(self.grid.shape) * self.grid.cell_m,
-                             cell_m, 0.0, len(self.zmax))
+                             cell_m, 0.0, max(len(self.zmax), 1))
             z = np.full(g.shape[0] * g.shape[1], np.inf)
             np.minimum.at(z, g.flat(self.points[:, :2]), self.points[:, 2])
             z = z.reshape(g.shape)
@@ -565,6 +573,7 @@ def _empty_eval(centres: np.ndarray) -> CandidateEvaluation:
         n_points=np.zeros(C, dtype=np.int64),
         density_per_m2=np.zeros(C),
         sigma_z_m=nanf.copy(),
+        max_residual_m=nanf.copy(),
         inlier_ratio=nanf.copy(),
         alpha_rad=nanf.copy(),
         torque_nm=nanf.copy(),
@@ -659,8 +668,10 @@ def _evaluate_class(
     mean, normal, lam = _batched_plane(Pa, Va)
     sigma = np.sqrt(lam).astype(np.float32)
     resid = _plane_distance(Pa, mean, normal)
-    bumps = np.count_nonzero((np.abs(resid) > cfg.bump_height_m) & Va, axis=1)
+    absr = np.where(Va, np.abs(resid), 0.0)
+    bumps = np.count_nonzero(absr > cfg.bump_height_m, axis=1)
     ev.sigma_z_m[alive] = sigma
+    ev.max_residual_m[alive] = absr.max(axis=1) if absr.shape[1] else 0.0
     rough = (sigma > cfg.max_sigma_z_m) | (bumps >= cfg.bump_min_points)
     keep = ~rough
     alive = reject(alive, rough, "rough")
@@ -766,8 +777,8 @@ def _elevated(grids: _MapGrids, centres: np.ndarray, z_site: np.ndarray, cfg: Si
         own, inside = _gather(g, lab, gi, gj, foot)
         surface = lab[gi * g.shape[1] + gj]
         surface = np.where(surface > 0, surface, np.where(inside, own, 0).max(axis=1))
-        z, inside = _gather(g, zlow, gi, gj, disc)
-        other, _ = _gather(g, lab, gi, gj, disc)
+        flat, inside = _gather_index(g, gi, gj, disc)  # one index for both tables
+        z, other = zlow[flat], lab[flat]
         low = inside & np.isfinite(z) & (other != surface[:, None])
         depth = np.where(low, z_site[sl, None] - z, -np.inf)
         deepest = depth.max(axis=1)

@@ -115,7 +115,10 @@ def test_rock_15cm_fails_rough():
     pts, lab = cloud(-3, 3, -3, 3, rock, seed=5)
     name, ev = reason_at(pts, lab, (0.0, 0.0))
     assert name == "rough", f"15 cm rock failed for {name} (sigma {ev.sigma_z_m[0]:.3f})"
-    assert reason_at(pts, lab, (2.0, 1.5))[0] == "passed", "flat ground beside the rock rejected"
+    assert 0.11 < ev.max_residual_m[0] < 0.17, f"largest residual {ev.max_residual_m[0]:.3f} m over a 15 cm rock"
+    flat, ev = reason_at(pts, lab, (2.0, 1.5))
+    assert flat == "passed", "flat ground beside the rock rejected"
+    assert ev.max_residual_m[0] < 0.06, f"largest residual {ev.max_residual_m[0]:.3f} m on flat ground"
     res = search_sites(pts, lab)
     assert res.rejected["rough"] > 0
     for s in res.sites:
