@@ -476,7 +476,13 @@ class TrackerConfig:
     reacq_min_score: float = 0.5  # appearance: correlation peak on the candidate's crop
     reacq_max_size_ratio: float = 2.0  # candidate area vs expected target area, either way
     reacq_require_class: bool = True  # when init gave a class
-    reacq_max_jump_frac: float = 1.0  # centre distance from the last position / image diagonal
+    # centre distance from the last confident position / image diagonal. While the track is
+    # LOST the flight service holds, so the area should be re-found near where it was lost; a
+    # candidate across the image is likely another area of the same class (random 106 with the
+    # class check: re-detection on a candidate 37 m away, the approach given up as drifted).
+    # 0.25 (~12 m at 30 m up) did not change random 106's outcome in one flight (its tracks
+    # slid without a LOST), so the default stays 1.0 (anywhere in the image) until more show it
+    reacq_max_jump_frac: float = 1.0
     reacq_center_cells: int = 3  # the peak must lie within this many cells of the candidate's centre
     reacq_max_candidates: int = 5  # appearance checks per frame (after the cheap filters)
     reacq_local: bool = True  # also re-acquire when the score comes back at the last position

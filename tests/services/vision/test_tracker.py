@@ -118,6 +118,8 @@ def _scene_with_reappearance(seed: int = 4):
 
 
 def test_reacquired_from_candidates():
+    # the target comes back 0.45 image diagonals from where it was lost: allowed by the default
+    # jump bound (1.0), refused by a tighter one (next test)
     frames, boxes, labels = _scene_with_reappearance()
     tr = corr_tracker(lost_frames=3, reacq_local=False)
     tr.init(frames[0], boxes[0], class_index=PAVED)
@@ -139,6 +141,18 @@ def test_reacquired_from_candidates():
     gx, gy = boxes[20, 0] + boxes[20, 2] / 2, boxes[20, 1] + boxes[20, 3] / 2
     cx, cy = cand_used[0].centroid_px
     assert abs(cx - gx) < 3 and abs(cy - gy) < 3, f"re-acquired candidate at {(cx, cy)}, target at {(gx, gy)}"
+
+
+def test_no_reacquisition_far_from_where_the_target_was_lost():
+    # reacq_max_jump_frac = 0.25 of the diagonal: the same target coming back 0.45 diagonals
+    # away is not taken, nor is anything else
+    frames, boxes, labels = _scene_with_reappearance()
+    tr = corr_tracker(lost_frames=3, reacq_local=False, reacq_max_jump_frac=0.25)
+    tr.init(frames[0], boxes[0], class_index=PAVED)
+    for k in range(1, 30):
+        r = tr.track(frames[k], candidates=extract_candidates(labels[k], min_area_px=200))
+        assert not r.reacquired, f"frame {k}: re-acquired candidate {r.candidate_id} far from the loss"
+    assert r.state == LOST
 
 
 def test_no_reacquisition_from_wrong_candidates():
