@@ -39,6 +39,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from services.vision.tracker import iou_xywh  # the vision service matches candidates with it too
+
 logger = logging.getLogger(__name__)
 
 THRESHOLDS = np.round(np.arange(0.0, 1.0 + 1e-9, 0.05), 2)
@@ -46,19 +48,6 @@ PRECISION_PX = 20.0
 
 
 # --------------------------------------------------------------------------- metrics
-
-
-def iou_xywh(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of boxes a, b float (N, 4) x y w h; NaN rows of a (no prediction) give 0. Returns (N,)."""
-    a, b = np.asarray(a, np.float64).reshape(-1, 4), np.asarray(b, np.float64).reshape(-1, 4)
-    ax2, ay2, bx2, by2 = a[:, 0] + a[:, 2], a[:, 1] + a[:, 3], b[:, 0] + b[:, 2], b[:, 1] + b[:, 3]
-    iw = np.clip(np.minimum(ax2, bx2) - np.maximum(a[:, 0], b[:, 0]), 0, None)
-    ih = np.clip(np.minimum(ay2, by2) - np.maximum(a[:, 1], b[:, 1]), 0, None)
-    inter = iw * ih
-    union = a[:, 2] * a[:, 3] + b[:, 2] * b[:, 3] - inter
-    with np.errstate(invalid="ignore", divide="ignore"):
-        iou = np.where(union > 0, inter / union, 0.0)
-    return np.nan_to_num(iou, nan=0.0)
 
 
 def centre_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -36,6 +36,7 @@ from shared_schema.keys import (
 from .camera import CameraConfig, Frame, ZenohCameraConfig, make_camera
 from .candidates import Candidate, extract_candidates
 from .ground import AttitudeHistory, ground_offset_map
+from .tracker import iou_xywh
 
 log = logging.getLogger(__name__)
 
@@ -94,16 +95,6 @@ class VisionConfig(ServiceConfig):
     attitude_max_gap_s: float = Field(0.2, gt=0)  # telemetry this far from a frame's stamp is not used
 
 
-def _iou(a, b) -> float:
-    ax, ay, aw, ah = (float(v) for v in a)
-    bx, by, bw, bh = (float(v) for v in b)
-    iw = max(0.0, min(ax + aw, bx + bw) - max(ax, bx))
-    ih = max(0.0, min(ay + ah, by + bh) - max(ay, by))
-    inter = iw * ih
-    union = aw * ah + bw * bh - inter
-    return inter / union if union > 0 else 0.0
-
-
 class CandidateHistory:
     """The candidate sets of the last few segmented frames, by frame seq.
 
@@ -136,10 +127,12 @@ class CandidateHistory:
         c = next((c for c in old if c.id == cand_id), None)
         if c is None:
             return None, "unknown_target"
-        same = [(n, _iou(c.bbox_xywh, n.bbox_xywh)) for n in newest if n.class_index == c.class_index]
-        best = max(same, key=lambda t: t[1], default=(None, 0.0))
-        if best[0] is not None and best[1] >= self.min_iou:
-            return best[0], "matched"
+        same = [n for n in newest if n.class_index == c.class_index]
+        if same:
+            ious = iou_xywh(np.repeat([c.bbox_xywh], len(same), axis=0), [n.bbox_xywh for n in same])
+            k = int(np.argmax(ious))
+            if ious[k] >= self.min_iou:
+                return same[k], "matched"
         return c, "old_box"
 
 

@@ -127,6 +127,19 @@ def crop_square(image: np.ndarray, center_xy: Sequence[float], side_px: float, o
                           borderMode=cv2.BORDER_CONSTANT, borderValue=tuple(float(v) for v in pad_value))
 
 
+def iou_xywh(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of boxes a, b float (N, 4) x y w h; NaN rows of a (no prediction) give 0. Returns (N,)."""
+    a, b = np.asarray(a, np.float64).reshape(-1, 4), np.asarray(b, np.float64).reshape(-1, 4)
+    ax2, ay2, bx2, by2 = a[:, 0] + a[:, 2], a[:, 1] + a[:, 3], b[:, 0] + b[:, 2], b[:, 1] + b[:, 3]
+    iw = np.clip(np.minimum(ax2, bx2) - np.maximum(a[:, 0], b[:, 0]), 0, None)
+    ih = np.clip(np.minimum(ay2, by2) - np.maximum(a[:, 1], b[:, 1]), 0, None)
+    inter = iw * ih
+    union = a[:, 2] * a[:, 3] + b[:, 2] * b[:, 3] - inter
+    with np.errstate(invalid="ignore", divide="ignore"):
+        iou = np.where(union > 0, inter / union, 0.0)
+    return np.nan_to_num(iou, nan=0.0)
+
+
 def box_visible_fraction(bbox_xywh: Sequence[float], width: int, height: int) -> float:
     """Fraction of a box's area that lies inside a width x height image."""
     x, y, w, h = bbox_xywh
@@ -586,6 +599,10 @@ class SiamTracker:
         self._kernel = None
 
     @property
+    def _class_check_on(self) -> bool:
+        return self._class_index is not None and self.cfg.min_class_fraction > 0
+
+    @property
     def class_index(self) -> int | None:
         """The target's terrain class given at init (None: unknown; no class check)."""
         return self._class_index
@@ -630,7 +647,8 @@ class SiamTracker:
         this frame (objects with class_index, area_px, bbox_xywh, id; e.g. services.vision.candidates.Candidate),
         used only while LOST. K: float (3, 3) intrinsics (px). altitude_m: camera height above ground (m).
         labels: the segmentation's class image of this frame (not an older one: the target moves
-        in the image), any resolution (scaled to the frame), for the class check (TrackerConfig.min_class_fraction); None: no check.
+        in the image), any resolution (scaled to the frame), for the class check
+        (TrackerConfig.min_class_fraction); None: no check.
         Returns the frame's TrackResult; IDLE (nothing) before init. Raises InvalidFrameError for a frame
         that is not an RGB uint8 image of the init size.
         """
@@ -641,8 +659,7 @@ class SiamTracker:
             raise InvalidFrameError(f"frame size {frame.shape[:2]} differs from the init frame {self._hw}")
         self._frame_index += 1
         # the class check only when it is on: off (the default) it costs nothing per frame
-        on = labels is not None and self._class_index is not None and self.cfg.min_class_fraction > 0
-        self._labels = labels if on else None
+        self._labels = labels if self._class_check_on else None
         if self._state == TRACKING:
             return self._track_step(frame, K, altitude_m)
         return self._reacquire(frame, candidates, K, altitude_m)
@@ -830,11 +847,10 @@ class SiamTracker:
             res.class_fraction = frac
             # with the class check on, the area is re-acquired only on a segmented frame that
             # shows its class there (the frames between count for the appearance alone)
-            class_ok = frac >= c.min_class_fraction if frac is not None else \
-                (self._class_index is None or c.min_class_fraction <= 0)
-            ok = sim >= c.reacq_local_score and (class_ok or frac is None)
-            self._local_hits = self._local_hits + 1 if ok else 0
-            if self._local_hits >= c.reacq_local_frames and class_ok:
+            wrong_class = frac is not None and frac < c.min_class_fraction
+            self._local_hits = self._local_hits + 1 if sim >= c.reacq_local_score and not wrong_class else 0
+            seen = frac is not None or not self._class_check_on
+            if self._local_hits >= c.reacq_local_frames and seen:
                 self._center, self._size = center, np.maximum(size, c.min_size_px)
                 return self._reacquired(res, out, idx, sim, K, altitude_m)
         return res
