@@ -98,6 +98,13 @@ class FusionSettings(StrictModel):
     # calls the paved pad sand: fused, those labels cut the region under the descending vehicle
     # and its site failed near_edge at 2-4 m (closed loop, default+gusts seed 108, three aborts).
     min_label_depth_m: float | None = Field(None, ge=0)
+    # while flight is in FINAL (a recent flight/state), masks seen from closer than this are not
+    # fused either: the site was chosen on the labels of the mapping altitude (10 m) and the
+    # descent onto it keeps them. The shipped model calls the paved pad a building from 5-7 m,
+    # inside its training range: fused, those labels cut the pad's region under the vehicle and
+    # the site failed near_edge (closed loop default seed 102: FINAL aborts; at 8 m none). The
+    # per-sweep hazard watch is geometric and does not need the labels. 0 turns it off.
+    final_min_label_depth_m: float = Field(8.0, ge=0)
 
 
 class SitesSettings(StrictModel):
@@ -416,10 +423,13 @@ class MappingService(Service):
                 labels[near] = label_points(points_map[near], T_camera_map, mask.info.K, mask.info.dist, img)
                 seen = labels >= 0
                 min_depth = min_label_depth(mask, f.min_label_depth_m)
+                final = self._phase() == "FINAL" and f.final_min_label_depth_m > min_depth
+                if final:
+                    min_depth = f.final_min_label_depth_m
                 if min_depth > 0 and seen.any() and float(np.median(
                         points_map[seen] @ T_camera_map[2, :3] + T_camera_map[2, 3])) < min_depth:
-                    labels[:] = -1  # too close for the model: geometry only
-                    self.stats.count("sweeps_unlabelled_too_close")
+                    labels[:] = -1  # too close for the model (or for the final descent): geometry only
+                    self.stats.count("sweeps_unlabelled_final" if final else "sweeps_unlabelled_too_close")
                 else:
                     self.stats.count("sweeps_labelled")
         else:
@@ -452,6 +462,13 @@ class MappingService(Service):
 
     def _on_flight_state(self, m: msg.FlightState) -> None:  # bus callback: store only
         self._flight_state = (time.monotonic(), m)
+
+    def _phase(self) -> str | None:
+        """Flight's phase from a recent flight/state; None when there is none."""
+        fs = self._flight_state
+        if fs is None or time.monotonic() - fs[0] > self.config.sites.target_max_age_s:
+            return None
+        return fs[1].phase
 
     def _target(self) -> tuple[np.ndarray, int] | None:
         """The site flight is landing on, from a recent flight/state; None when there is none."""

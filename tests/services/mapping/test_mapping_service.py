@@ -145,3 +145,52 @@ def test_the_closest_fused_view_comes_from_the_masks_model_unless_configured():
     assert min_label_depth(mk((5.0, 60.0)), 3.0) == 3.0 and min_label_depth(mk((5.0, 60.0)), 0.0) == 0.0
     with pytest.raises(m.SchemaError, match="valid_depth_m"):
         decode_as(m.LabelMask, m.LabelMask(**{**mk((5.0, 60.0)).__dict__, "valid_depth_m": np.array([9.0, 2.0])}).encode())
+
+
+@pytest.mark.parametrize("phase", ["FINAL", "MAP"])
+def test_the_final_descent_keeps_the_labels_of_the_mapping_altitude(mapping, client_settings, phase):
+    """The shipped model calls the pad a building from 5-7 m, inside its 5-60 m training range.
+    In FINAL those masks (from under fusion.final_min_label_depth_m, 8 m) must not relabel the
+    ground under the vehicle; in any other phase they are fused as before."""
+    from shared_schema.classes import BUILDING
+
+    keys = Keys("mp")
+    traj = synth.Trajectory(t_hover=0.5, t_end=6.5, z0=10.0, z_end=4.0, dx=1.0, dy=0.5, yaw_end=0.2)
+    world = synth.cluttered_world(seed=2)
+    with open_session(client_settings) as s:
+        bus = Bus(s, keys)
+        maps = Fifo(100)
+        bus.subscribe(MAPPING_MAP, maps.put)
+        pub_state = bus.publisher(FLIGHT_STATE)
+        stop = threading.Event()
+
+        def state():  # flight's 5 Hz flight/state, as the flight service sends it
+            while not stop.is_set():
+                pub_state.put(m.FlightState(time.time_ns(), phase, "SELECT", "test", 1.0, 10.0, np.zeros(3),
+                                            target_class_id=PAVED))
+                stop.wait(0.2)
+
+        th = threading.Thread(target=state, daemon=True)
+        th.start()
+        try:
+            synth.publish_descent(bus, traj, world, K, PAVED, label_below=(7.5, BUILDING))
+            time.sleep(1.5)
+        finally:
+            stop.set()
+            th.join(timeout=2)
+        snaps = maps.drain()
+        assert snaps, "no map snapshot"
+        snap = snaps[-1]
+        end = traj.pose(np.array([6.5]))[1][0]
+        start = traj.pose(np.array([0.0]))[1][0]
+        odo_end = mapping._last_odo.position_m  # map frame: origin at the start pose
+        under = (snap.confidence > 0) & (np.linalg.norm(snap.points[:, :2] - odo_end[:2], axis=1) <= 1.5)
+        assert under.sum() >= 30, f"{under.sum()} labelled voxels under the vehicle (moved {end - start})"
+        building = float((snap.labels[under] == BUILDING).mean())
+        counts = mapping.stats.snapshot()[0]
+        if phase == "FINAL":
+            assert building < 0.05, f"{building:.0%} of the ground under the final descent took the low masks' label"
+            assert counts.get("sweeps_unlabelled_final", 0) >= 15, counts
+        else:
+            assert building > 0.15, f"only {building:.0%} building: the test does not show the low masks fused"
+            assert counts.get("sweeps_unlabelled_final", 0) == 0, counts
