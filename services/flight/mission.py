@@ -201,6 +201,15 @@ class MissionConfig:
     # the track slid along it (evaluation random 106; default 102's edge-cut strip lost its
     # score 4-8 times in an approach). > 1 turns it off
     approach_strip_fraction: float = 0.9
+    # a candidate whose box comes within this many pixels of the image border is cut by it: a
+    # track started on the part in view slides as the rest comes in (evaluation random 106;
+    # random 103's top-edge box drifted 22 m in 1 s). SEARCH flies towards it at search altitude,
+    # at most `candidate_look_max_m`, to see it whole before choosing; still cut at its ground
+    # point or that far on, it is approached by its ground point without a track. False: a cut
+    # candidate is chosen at once and tracked as any other
+    approach_edge_cut: bool = True
+    candidate_edge_margin_px: float = 2.0
+    candidate_look_max_m: float = 15.0
     map_timeout_s: float = 60.0
     select_timeout_s: float = 30.0
     approval_timeout_s: float = 60.0
@@ -676,6 +685,7 @@ class Mission:
         self._site: Site | None = None
         self._site_origin: np.ndarray | None = None  # where the FINAL site was when chosen
         self._search_climb_xy: np.ndarray | None = None  # SEARCH below its altitude: climb here first
+        self._look_origin_xy: np.ndarray | None = None  # SEARCH flying to see a cut candidate whole: from here
         self._final_offset: np.ndarray | None = None  # LIO minus autopilot, held through FINAL
         self._final_near = self._final_transit_up = False  # FINAL transit: over the site / climbed
         self._frame_shift_noticed = False
@@ -1277,6 +1287,7 @@ class Mission:
             self._wp_index = 0
         self._search_yaw = self._yaw()
         self._search_climb_xy = None
+        self._look_origin_xy = None
 
     def _enter_approach(self, resumed: bool = False, candidate: CandidateInfo | None = None,
                         ground_xy: np.ndarray | None = None, rerequest: bool = False, **_) -> None:
@@ -1309,15 +1320,38 @@ class Mission:
                                 None if self._cands is None else self._cands.seq, bbox))
 
     def _span(self, bbox: np.ndarray, width: int, height: int) -> str | None:
-        """How the box crosses the frame when it is not worth tracking ("fills the view",
-        "crosses the view"), else None."""
+        """How the box lies in the frame when it is not worth tracking ("fills the view",
+        "crosses the view", "is cut by the image edge"), else None."""
         c = self.cfg
         fx, fy = bbox[2] / max(width, 1), bbox[3] / max(height, 1)
         if fx >= c.approach_wide_fraction and fy >= c.approach_wide_fraction:
             return "fills the view"
         if max(fx, fy) >= c.approach_strip_fraction:
             return "crosses the view"
+        if self._cut(bbox, width, height):
+            return "is cut by the image edge"
         return None
+
+    def _cut(self, bbox: np.ndarray, width: int, height: int) -> bool:
+        m = self.cfg.candidate_edge_margin_px
+        x, y, w, h = (float(v) for v in bbox)
+        return self.cfg.approach_edge_cut and (x <= m or y <= m or x + w >= width - m or y + h >= height - m)
+
+    def _keep_looking(self, cand: CandidateInfo, ground: np.ndarray) -> bool:
+        """SEARCH's choice is cut by the image edge and worth flying on to see it whole."""
+        c, cands = self.cfg, self._cands
+        if cand.bbox_xywh is None or cands is None:
+            return False
+        bbox = np.asarray(cand.bbox_xywh, float)
+        if self._span(bbox, cands.width, cands.height) != "is cut by the image edge":
+            self._look_origin_xy = None
+            return False
+        pos = self._pos()[:2]
+        if self._look_origin_xy is None:
+            self._look_origin_xy = pos.copy()
+            self._notice("info", f"candidate {cand.id} is cut by the image edge: flying on to see it whole")
+        return (float(np.linalg.norm(pos - self._look_origin_xy)) < c.candidate_look_max_m
+                and float(np.linalg.norm(ground - pos)) > c.waypoint_tolerance_m)
 
     def _rerequest(self) -> None:
         """Request the track again for the fresh candidate nearest the area being approached."""
@@ -1451,9 +1485,15 @@ class Mission:
             chosen = self._choose_candidate()
             if chosen is not None:
                 cand, ground = chosen
+                if self._keep_looking(cand, ground):
+                    v_xy = clip_norm(c.search_xy_gain_per_s * (ground - self._pos()[:2]), c.max_xy_speed_m_s)
+                    vz = self._alt_hold_vz(c.search_alt_m, c.max_up_speed_m_s, c.max_down_speed_m_s)
+                    self._velocity(np.array([v_xy[0], v_xy[1], vz]), self._search_yaw)
+                    return
                 self._goto(APPROACH, f"candidate {cand.id} (class {cand.class_id}) chosen", candidate=cand,
                            ground_xy=ground)
                 return
+            self._look_origin_xy = None
         if self._wp_index >= len(self._waypoints):
             self._goto(RETURN, "search pattern flown without a candidate")
             return

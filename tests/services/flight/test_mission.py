@@ -704,6 +704,63 @@ def test_a_candidate_spanning_the_frame_is_approached_without_a_track(bbox):
     assert list(r.of(M.RequestTrack)[-1].bbox_xywh) == [300, 220, 40, 40]
 
 
+def _edge_scenario(cfg: M.MissionConfig, whole_within_m: float | None) -> Scenario:
+    """A paved area at (20, 10) whose box touches the left image edge until the vehicle is
+    within `whole_within_m` of it (None: always cut), as a region half out of view does."""
+    r = Scenario(cfg)
+
+    def cands(q):
+        if not q.publish_candidates:
+            return None
+        near = whole_within_m is not None and np.linalg.norm(q.target - q.vehicle.pos[:2]) <= whole_within_m
+        bbox = [200, 200, 60, 60] if near else [0, 200, 60, 60]
+        return candidates(q.t, [M.CandidateInfo(id=4, class_id=PAVED, area_px=3600, area_m2=60.0,
+                                                centroid_px=np.array([bbox[0] + 30.0, 230.0]),
+                                                bbox_xywh=np.array(bbox), offset_m=cam_offset(q, q.target))])
+
+    r.periodic[0] = cands
+    return r
+
+
+def test_a_candidate_cut_by_the_image_edge_is_seen_whole_before_it_is_tracked():
+    # a region half out of view: a track of its visible part slides as the rest comes in, so
+    # SEARCH flies on towards it at search altitude and chooses it (and requests the track by
+    # its whole box) only once it is whole in view
+    r = _edge_scenario(M.MissionConfig(**FAST), whole_within_m=12.0)
+    r.to_phase(M.APPROACH)
+    req = r.of(M.RequestTrack)
+    assert req and list(req[-1].bbox_xywh) == [200, 200, 60, 60], "the track was requested on the cut box"
+    d = float(np.linalg.norm(r.target - r.vehicle.pos[:2]))
+    assert 10.0 <= d <= 12.0 + 1e-6, f"chosen {d:.1f} m from the area: not when it came whole into view"
+    assert abs(r.vehicle.pos[2] - r.cfg.search_alt_m) < 1.5, "the look is flown at search altitude"
+    assert any("cut by the image edge" in n.text for n in r.of(M.Notice))
+
+
+@pytest.mark.parametrize("look_max_m", [15.0, 40.0], ids=["look_limit", "at_ground_point"])
+def test_a_candidate_that_stays_cut_is_approached_by_its_ground_point(look_max_m):
+    # larger than the view or cut whatever the vehicle does: after `candidate_look_max_m` (or at
+    # its ground point) it is taken as it is, by its ground point, without a track
+    r = _edge_scenario(M.MissionConfig(**FAST, candidate_look_max_m=look_max_m), whole_within_m=None)
+    r.track_state = None
+    r.to_phase(M.APPROACH)
+    assert not r.of(M.RequestTrack), "a track was requested for a cut candidate"
+    moved = float(np.linalg.norm(r.vehicle.pos[:2]))  # the search started over (0, 0)
+    left = float(np.linalg.norm(r.target - r.vehicle.pos[:2]))
+    if look_max_m == 15.0:
+        assert 14.0 <= moved <= 15.5, f"looked {moved:.1f} m"
+    else:
+        assert left <= r.cfg.waypoint_tolerance_m + 0.5, f"chosen {left:.1f} m short of the ground point"
+    r.run_until(lambda q: q.phase != M.APPROACH, max_s=90, what="leaving APPROACH")
+    assert r.phase == M.MAP and np.linalg.norm(r.vehicle.pos[:2] - r.target) < 1.0, r.mission.reason
+
+
+def test_the_edge_look_can_be_turned_off():
+    r = _edge_scenario(M.MissionConfig(**FAST, approach_edge_cut=False), whole_within_m=None)
+    r.to_phase(M.APPROACH)
+    assert list(r.of(M.RequestTrack)[-1].bbox_xywh) == [0, 200, 60, 60]
+    assert np.linalg.norm(r.target - r.vehicle.pos[:2]) > 18.0, "flew on before choosing"
+
+
 def test_approach_timeout_counts_across_track_lost_holds():
     # A track that flaps LOST/reacquired every second never lets the vehicle centre; each
     # reacquisition resumes APPROACH, but its timeout counts from the area's choice.
