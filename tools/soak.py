@@ -184,6 +184,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="out/soak")
     p.add_argument("--render", choices=("thread", "process"), default="thread",
                    help="the simulator's camera/LiDAR rendering (SimConfig.render)")
+    p.add_argument("--mapping", type=json.loads, default={}, metavar="JSON",
+                   help='overrides of the mapping config tables, e.g. \'{"fusion": {"max_voxels": 300000}}\' '
+                        "(a map that fills within the warm-up: what grows after it is not the map)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s soak %(levelname)s %(message)s")
     out = Path(args.out)
@@ -191,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     res = run_trial(out / "run", TrialOptions(scenario=args.scenario, seed=args.seed, mission=SOAK_MISSION,
                                              timeout_s=args.warmup_s + 60 * args.minutes, print_phases=True,
-                                             sim={"render": args.render}, on_poll=sampler))
+                                             sim={"render": args.render}, mapping=args.mapping, on_poll=sampler))
     phases = [ph for _, ph, _ in res.phases]
     if res.outcome != "timeout" or "SEARCH" not in phases:
         log.error("the soak flight did not stay up searching: %s, phases %s", res.outcome, phases)
