@@ -111,6 +111,11 @@ class CandidateHistory:
     def add(self, seq: int, cands: list[Candidate]) -> None:
         self._sets.append((seq, cands))
 
+    @property
+    def newest(self) -> list[Candidate]:
+        """The newest frame's candidates (none before the first segmentation)."""
+        return self._sets[-1][1] if self._sets else []
+
     def resolve(self, seq: int | None, cand_id: int) -> tuple[Candidate | None, str]:
         """(candidate, how): how is "current" (named in the newest set), "matched" (found in an
         older set and in the newest by overlap), "old_box" (older set only: its box as it was),
@@ -217,7 +222,6 @@ class VisionService(Service):
         bus.subscribe(FLIGHT_TELEMETRY, self._on_telemetry)
         bus.subscribe(MAPPING_ODOMETRY, self.odometry.put)
         self.last_candidates: msg.Candidates | None = None
-        self._cand_objs: list[Candidate] = []
         self._cand_history = CandidateHistory(cfg.segmentation.candidates_history)
         self._last_seg_t = 0.0
         self._next_preview = 0.0
@@ -302,7 +306,6 @@ class VisionService(Service):
         cands = extract_candidates(labels, frame.info.K, alt if alt and alt > 0.5 else None,
                                    min_area_px=sc.min_area_px, max_candidates=sc.max_candidates,
                                    max_pixels=sc.candidates_max_pixels)
-        self._cand_objs = cands
         self._cand_history.add(frame.seq, cands)
         self.last_candidates = msg.Candidates(stamp_ns=frame.stamp_ns, seq=frame.seq, width=frame.info.width,
                                               height=frame.info.height, altitude_m=alt,
@@ -361,7 +364,7 @@ class VisionService(Service):
             res = self.tracker.init(frame.image_rgb, box, class_index=cls, altitude_m=alt, K=K)
             self._initialised = True
         else:
-            res = self.tracker.track(frame.image_rgb, candidates=self._cand_objs, K=K, altitude_m=alt, labels=labels)
+            res = self.tracker.track(frame.image_rgb, candidates=self._cand_history.newest, K=K, altitude_m=alt, labels=labels)
         self.last_track = track_message(res, frame, req.request_id, self.ground_offset(res, frame, alt))
         self.pub_track.put(self.last_track)
         self.stats.count("tracks")
@@ -370,7 +373,7 @@ class VisionService(Service):
 
     def _preview(self, frame: Frame, labels: np.ndarray) -> None:
         pc = self.config.preview
-        img = overlay(frame.image_rgb, labels, pc.width, self._cand_objs, self.last_track)
+        img = overlay(frame.image_rgb, labels, pc.width, self._cand_history.newest, self.last_track)
         ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, pc.jpeg_quality])
         if ok:
             self.pub_preview.put(msg.Preview(stamp_ns=frame.stamp_ns, jpeg=jpg.tobytes(), width=img.shape[1],
