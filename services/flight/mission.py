@@ -191,6 +191,11 @@ class MissionConfig:
     # when chosen: beyond, the track slid along something (a long road) and is no longer the
     # area chosen (an evaluation flight followed a road 100 m to the world's edge)
     approach_max_drift_m: float = 20.0
+    # a track re-detected (after LOST) this far from where the area was is another region of the
+    # same class: the track is requested again on the fresh candidate nearest the area instead
+    # (evaluation rough_paved 110: three areas given up within 4 s, each "drifted 22-31 m" 0.1 s
+    # after a re-detection, then RETURN); the re-requests count towards the APPROACH timeout
+    approach_redetect_max_jump_m: float = 8.0
     # a candidate whose box spans this share of the frame both ways (landable ground all round)
     # is not tracked: a box of the whole image follows the image itself, and a patch of uniform
     # terrain slides (evaluation random 118: every approach "drifted 20 m" within 6-12 s). The
@@ -686,6 +691,7 @@ class Mission:
         self._site_origin: np.ndarray | None = None  # where the FINAL site was when chosen
         self._search_climb_xy: np.ndarray | None = None  # SEARCH below its altitude: climb here first
         self._look_origin_xy: np.ndarray | None = None  # SEARCH flying to see a cut candidate whole: from here
+        self._redetected = False  # the newest track re-detected the target: check where
         self._final_offset: np.ndarray | None = None  # LIO minus autopilot, held through FINAL
         self._final_near = self._final_transit_up = False  # FINAL transit: over the site / climbed
         self._frame_shift_noticed = False
@@ -945,6 +951,7 @@ class Mission:
         self._track = ev
         if ev.state == "TRACKING":
             self._tracking = True
+            self._redetected = self._redetected or ev.reacquired
             if self.phase == HOLD and self._hold_kind == "track_lost":
                 self._resume_from_hold(f"track reacquired{' (tracker re-detection)' if ev.reacquired else ''}")
         elif self.phase == APPROACH and (ev.state == "LOST" or (ev.state == "IDLE" and self._tracking)):
@@ -1297,7 +1304,7 @@ class Mission:
                 self._tracking, self._track = False, None
                 self._rerequest()
             return
-        self._rerequest_pending = False
+        self._rerequest_pending = self._redetected = False
         self._request_id += 1
         self._tracking = False
         self._track = None
@@ -1566,12 +1573,25 @@ class Mission:
         if tr is None or tr.state != "TRACKING" or not self._fresh(tr, c.track_max_age_s):
             self._velocity(np.zeros(3), self._approach_yaw)  # wait for the tracker, hovering
             return
+        before = self._target_ground_xy
         if tr.offset_map is not None:  # a fixed ground point: latency and tilt taken out
             self._target_ground_xy = self._pos_at(tr.captured_s)[:2] + np.asarray(tr.offset_map, float)
             off_map = self._target_ground_xy - self._pos()[:2]
         else:  # nadir approximation, as of now
             off_map = camera_offset_to_map(tr.offset_m, self._yaw(), self._R_cam)
             self._target_ground_xy = self._pos()[:2] + off_map
+        if self._redetected:
+            self._redetected = False
+            jump = None if before is None else float(np.linalg.norm(self._target_ground_xy - before))
+            if jump is not None and jump > c.approach_redetect_max_jump_m:
+                self._target_ground_xy = before
+                self._notice("warning", f"the tracker re-detected the area {jump:.0f} m from where it was: "
+                                        "requesting the track again on the candidate nearest it")
+                self._tracking, self._track = False, None
+                self._rerequest_pending = True
+                self._rerequest()
+                self._velocity(np.zeros(3), self._approach_yaw)
+                return
         if self._approach_origin_xy is None:
             self._approach_origin_xy = self._target_ground_xy.copy()
         drift = float(np.linalg.norm(self._target_ground_xy - self._approach_origin_xy))

@@ -647,6 +647,43 @@ def test_track_lost_timeout_searches_elsewhere_and_excludes_the_area():
     assert r.phase == M.SEARCH, "an area that failed is not approached again"
 
 
+def test_a_redetection_far_from_the_area_is_not_taken_for_the_area():
+    # LOST, then the tracker's re-detection picks another region of the class 25 m away: that is
+    # not the area sliding. The area is not given up; the track is requested again on the fresh
+    # candidate nearest the area, and the approach goes on to MAP over the area.
+    r = Scenario(M.MissionConfig(**FAST))
+    r.to_phase(M.APPROACH)
+    r.run(2)
+    n_req = len(r.of(M.RequestTrack))
+    area = r.target.copy()
+    elsewhere = area + np.array([25.0, 0.0])
+    req0 = r.mission._request_id
+    r.track_state = "LOST"
+    r.run(1)
+    assert r.phase == M.HOLD
+    r.track_state = None
+    out = r.send(M.Track(r.t, "TRACKING", cam_offset(r, elsewhere), reacquired=True, request_id=req0))
+    out += r.tick()
+    assert r.phase == M.APPROACH, f"{r.phase}: {r.mission.reason}"
+    reqs = r.of(M.RequestTrack)
+    assert len(reqs) == n_req + 1 and reqs[-1].request_id > req0, "the track was not requested again"
+    assert reqs[-1].candidate_id == 7, "requested again on another candidate than the area's"
+    assert np.linalg.norm(r.mission._target_ground_xy - area) < 1.0, "the far re-detection moved the target"
+    assert any("re-detected" in n.text for n in r.of(M.Notice, out))
+    r.track_state = "TRACKING"  # the new request tracks the area
+    r.run_until(lambda q: q.phase != M.APPROACH, max_s=90, what="leaving APPROACH")
+    assert r.phase == M.MAP and np.linalg.norm(r.vehicle.pos[:2] - area) < 1.5, r.mission.reason
+    # a re-detection near where the area was is taken
+    r = Scenario(M.MissionConfig(**FAST))
+    r.to_phase(M.APPROACH)
+    r.run(2)
+    req0 = r.mission._request_id
+    r.track_state = None
+    r.send(M.Track(r.t, "TRACKING", cam_offset(r, r.target + [3.0, 0.0]), reacquired=True, request_id=req0))
+    r.tick()
+    assert r.mission._request_id == req0 and np.linalg.norm(r.mission._target_ground_xy - r.target - [3.0, 0]) < 0.5
+
+
 def test_a_track_that_slides_away_from_the_chosen_area_is_given_up():
     # The tracked ground point slides along (a long road) at 1.5 m/s: once it is more than
     # approach_max_drift_m from where the candidate was chosen, the area is given up, and that
