@@ -61,6 +61,7 @@ MAPPING_LOST_ACTIONS = ("land", "return")
 GCS_LOST_ACTIONS = ("continue", "return")
 FINAL_POSITIONS = ("held_offset", "lio")
 HAZARD_KINDS = ("person", "vehicle", "obstacle")
+CUT_BY_EDGE = "is cut by the image edge"  # _span: a candidate box touching the image border
 
 
 class MissionConfigError(ValueError):
@@ -1336,7 +1337,7 @@ class Mission:
         if max(fx, fy) >= c.approach_strip_fraction:
             return "crosses the view"
         if self._cut(bbox, width, height):
-            return "is cut by the image edge"
+            return CUT_BY_EDGE
         return None
 
     def _cut(self, bbox: np.ndarray, width: int, height: int) -> bool:
@@ -1350,7 +1351,7 @@ class Mission:
         if cand.bbox_xywh is None or cands is None:
             return False
         bbox = np.asarray(cand.bbox_xywh, float)
-        if self._span(bbox, cands.width, cands.height) != "is cut by the image edge":
+        if self._span(bbox, cands.width, cands.height) != CUT_BY_EDGE:
             self._look_origin_xy = None
             return False
         pos = self._pos()[:2]
@@ -1493,9 +1494,7 @@ class Mission:
             if chosen is not None:
                 cand, ground = chosen
                 if self._keep_looking(cand, ground):
-                    v_xy = clip_norm(c.search_xy_gain_per_s * (ground - self._pos()[:2]), c.max_xy_speed_m_s)
-                    vz = self._alt_hold_vz(c.search_alt_m, c.max_up_speed_m_s, c.max_down_speed_m_s)
-                    self._velocity(np.array([v_xy[0], v_xy[1], vz]), self._search_yaw)
+                    self._fly_search(ground)
                     return
                 self._goto(APPROACH, f"candidate {cand.id} (class {cand.class_id}) chosen", candidate=cand,
                            ground_xy=ground)
@@ -1519,7 +1518,12 @@ class Mission:
             wp = self._search_climb_xy
         else:
             self._search_climb_xy = None
-        v_xy = clip_norm(c.search_xy_gain_per_s * (wp - pos[:2]), c.max_xy_speed_m_s)
+        self._fly_search(wp)
+
+    def _fly_search(self, wp: np.ndarray) -> None:
+        """Towards a ground point (map x, y) at search altitude, the search's yaw."""
+        c = self.cfg
+        v_xy = clip_norm(c.search_xy_gain_per_s * (wp - self._pos()[:2]), c.max_xy_speed_m_s)
         vz = self._alt_hold_vz(c.search_alt_m, c.max_up_speed_m_s, c.max_down_speed_m_s)
         self._velocity(np.array([v_xy[0], v_xy[1], vz]), self._search_yaw)
 

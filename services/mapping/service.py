@@ -463,19 +463,23 @@ class MappingService(Service):
     def _on_flight_state(self, m: msg.FlightState) -> None:  # bus callback: store only
         self._flight_state = (time.monotonic(), m)
 
-    def _phase(self) -> str | None:
-        """Flight's phase from a recent flight/state; None when there is none."""
+    def _recent_flight_state(self) -> msg.FlightState | None:
+        """The last flight/state if it is recent (sites.target_max_age_s), else None."""
         fs = self._flight_state
         if fs is None or time.monotonic() - fs[0] > self.config.sites.target_max_age_s:
             return None
-        return fs[1].phase
+        return fs[1]
+
+    def _phase(self) -> str | None:
+        """Flight's phase from a recent flight/state; None when there is none."""
+        m = self._recent_flight_state()
+        return None if m is None else m.phase
 
     def _target(self) -> tuple[np.ndarray, int] | None:
         """The site flight is landing on, from a recent flight/state; None when there is none."""
-        fs = self._flight_state
-        if fs is None or time.monotonic() - fs[0] > self.config.sites.target_max_age_s:
+        m = self._recent_flight_state()
+        if m is None:
             return None
-        m = fs[1]
         if m.target_m is None or m.target_class_id is None or not np.all(np.isfinite(m.target_m)):
             return None
         if not 0 <= m.target_class_id < NUM_CLASSES:
