@@ -104,4 +104,9 @@ def test_replayed_sensors_through_vision_and_mapping_choose_the_flights_site(tmp
     assert res2.target.score >= listed[-1].score, (
         f"the flight's site scores {res2.target.score:.3g} in the replayed map, below all {len(listed)} listed "
         f"sites (best {best.score:.3g} at {best.position_m}, last {listed[-1].score:.3g})")
-    assert abs(best.position_m[2] - chosen.target_m[2]) <= 0.15, (best.position_m, chosen.target_m)
+    # on the same surface: the best replayed site and the flight's site, both in the replayed map.
+    # Not against the live map's height: each mapping service takes its map origin from the
+    # autopilot's estimate at its own first sweep, and the replay's first sweep comes seconds
+    # before the live service's (the recorder starts first), while the simulated estimate's height
+    # bias walks 0.04 m/sqrt(s): the two maps' heights differ by that walk (0.29 m seen once)
+    assert abs(best.position_m[2] - res2.target.position_m[2]) <= 0.15, (best.position_m, res2.target.position_m)
