@@ -60,6 +60,13 @@ class LioSettings(StrictModel):
     # the descent (tools/bench/eval_lio.py: ATE 0.29 m instead of divergence on the 30 m descent)
     voxel_m: float = Field(2.0, gt=0)
     plane_max_thickness_m: float = Field(0.08, gt=0)
+    # a map voxel's points make a plane only when they spread this far (RMS) along its second
+    # axis. A descent lays each ring a little further in on every sweep, so 2 m voxels fill with
+    # lines centimetres to decimetres apart whose fitted normals tilt by the range noise over the
+    # gap and pull the registration sideways: at the core's 0.08 m the evaluation's 30 m descent
+    # over random world 7 went 77 m sideways (ATE 76.6 m; default world 0.51 m), at 0.2 m 0.31 m
+    # (0.18 m); 0.3 m and more leave too few planes near the ground (tools/bench/eval_lio.py)
+    plane_min_spread_m: float = Field(0.2, gt=0)
     map_radius_m: float = Field(80.0, gt=0)
     max_features: int = Field(2000, ge=50)
     max_range_m: float = Field(100.0, gt=0)
@@ -271,6 +278,7 @@ class MappingService(Service):
                          time_offset_lidar_to_imu_ns=self.calib.time_offset_lidar_to_imu_ns, voxel_m=s.voxel_m,
                          map_radius_m=s.map_radius_m, max_features=s.max_features, max_range_m=s.max_range_m,
                          min_range_m=s.min_range_m, plane_max_thickness_m=s.plane_max_thickness_m,
+                         plane_min_spread_m=s.plane_min_spread_m,
                          registration=RegistrationConfig(prior_axes=s.prior_axes),
                          init_from_prior=s.use_autopilot_prior)
 

@@ -13,7 +13,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent / "lio"))
 import lio_synth as synth  # noqa: E402
 
-from services.mapping.service import MappingConfig, MappingService  # noqa: E402
+from services.mapping.lio import LioPipeline  # noqa: E402
+from services.mapping.service import LioSettings, MappingConfig, MappingService  # noqa: E402
 from services.runtime import Bus, Fifo, open_session  # noqa: E402
 from services.runtime.calibration import Calibration  # noqa: E402
 from services.runtime.config import dump_toml  # noqa: E402
@@ -194,3 +195,19 @@ def test_the_final_descent_keeps_the_labels_of_the_mapping_altitude(mapping, cli
         else:
             assert building > 0.15, f"only {building:.0%} building: the test does not show the low masks fused"
             assert counts.get("sweeps_unlabelled_final", 0) == 0, counts
+
+
+
+def test_the_lio_plane_spread_reaches_the_pipeline(mapping):
+    """`lio.plane_min_spread_m` (default 0.2 m: ring lines laid a little apart on successive sweeps
+    of a descent are not planes) is what the service's LIO map fits planes with."""
+    deadline = time.monotonic() + 10.0
+    while not hasattr(mapping, "lio") and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert mapping.lio.map.plane_min_spread_m == 0.2
+    cfg = mapping.config.model_copy(update={"lio": LioSettings(plane_min_spread_m=0.12)})
+    svc = MappingService(cfg)
+    svc.calib = mapping.calib
+    assert LioPipeline(svc._lio_config()).map.plane_min_spread_m == 0.12
+    with pytest.raises(ValueError):
+        LioSettings(plane_min_spread_m=0.0)

@@ -36,6 +36,32 @@ def test_points_of_one_ring_line_do_not_make_a_plane():
     assert not vm.plane_ok[: vm.n].any(), "collinear points accepted as a plane"
 
 
+
+def _ring_lines(rng, gaps_m, n_per_line=10, sigma=0.03):
+    """Points of LiDAR rings crossing one 2 m ground voxel along x, at y = 0.8 + gap (3 cm noise)."""
+    out = []
+    for g in gaps_m:
+        x = rng.uniform(0.05, 1.95, n_per_line)
+        out.append(np.column_stack([x, np.full(n_per_line, 0.8 + g), 1.0 + sigma * rng.standard_normal(n_per_line)]))
+    return np.vstack(out)
+
+
+def test_ring_lines_close_together_do_not_make_a_plane_but_rings_apart_do():
+    """A descending LiDAR lays the same ring a little further in on every sweep: a 2 m voxel fills
+    with lines a few cm to decimetres apart, whose fitted normal tilts by the range noise over the
+    gap (3 cm over 0.3 m: several degrees) and gives the registration a false horizontal pull. In
+    the evaluation (tools/bench/eval_lio.py, random world 7) such planes drove a 30 m descent 77 m
+    sideways. Rings of the same sweep lie metres apart and make a plane with a vertical normal."""
+    rng = np.random.default_rng(3)
+    vm = VoxelMap(voxel_m=2.0, plane_max_thickness_m=0.08, plane_min_spread_m=0.2, max_points_per_voxel=20)
+    vm.insert(_ring_lines(rng, [0.0, 0.1, 0.3]))  # one ring, three sweeps: spread ~0.12 m RMS
+    assert vm.n == 1 and not vm.plane_ok[0], "lines 0.1-0.3 m apart accepted as a plane"
+    vm = VoxelMap(voxel_m=2.0, plane_max_thickness_m=0.08, plane_min_spread_m=0.2, max_points_per_voxel=20)
+    vm.insert(_ring_lines(rng, [0.0, 1.0]))  # two rings 1 m apart: spread 0.5 m
+    assert vm.n == 1 and vm.plane_ok[0], "two rings 1 m apart not accepted as a plane"
+    assert abs(vm.normal[0, 2]) > np.cos(np.radians(5.0)), f"normal {vm.normal[0]} not vertical"
+
+
 def test_eviction_bounds_memory_while_flying():
     rng = np.random.default_rng(1)
     vm = VoxelMap(voxel_m=1.0, max_points_per_voxel=10, radius_m=20.0)
