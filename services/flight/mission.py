@@ -114,6 +114,12 @@ class MissionConfig:
     # approach (visual servoing)
     approach_gain_per_s: float = 0.6  # v_xy = gain * offset_m (map axes)
     approach_max_xy_speed_m_s: float = 2.0
+    # the approach speeds up at most this fast (0: at once). The camera is fixed to the body, and
+    # a multirotor tilts by atan(a / g) to accelerate: a step to 2 m/s tilted the view ~7 deg and
+    # pushed an area chosen near the top edge out of it in 0.35 s (evaluation random 112: 45 px);
+    # at 0.5 m/s^2 the tilt stays under 3 deg. Slowing down is not limited (it is the servo's
+    # own gain). A gimballed camera does not need it
+    approach_max_accel_m_s2: float = 0.5
     approach_descent_speed_m_s: float = 1.0
     approach_descent_gate_m: float = 3.0  # descend only while |offset| is below this
     approach_center_tolerance_m: float = 0.7
@@ -214,7 +220,12 @@ class MissionConfig:
     # point or that far on, it is approached by its ground point without a track. False: a cut
     # candidate is chosen at once and tracked as any other
     approach_edge_cut: bool = True
-    candidate_edge_margin_px: float = 2.0
+    # the margin, a fraction of the image width (on both axes): 0.04 is 17 px of a 424 x 240
+    # image over 69 x 42 deg, ~6 px per degree of tilt, and the approach's speed ramp tilts the
+    # view by up to ~3 deg; a box closer to the border is pushed out of the view as the approach
+    # starts (random 112: a box 5 px from the top edge went out within 0.35 s, before the ramp,
+    # and the tracker lost it)
+    candidate_edge_margin_frac: float = 0.04
     candidate_look_max_m: float = 15.0
     map_timeout_s: float = 60.0
     select_timeout_s: float = 30.0
@@ -264,6 +275,8 @@ class MissionConfig:
             raise MissionConfigError(
                 "mission.descent_slow_m_s/descent_fast_m_s: need 0 < slow <= fast <= max_down_speed_m_s"
             )
+        if not self.candidate_edge_margin_frac < 0.5:
+            raise MissionConfigError("mission.candidate_edge_margin_frac: must be below 0.5 (of the image width)")
         if not self.battery_critical <= self.battery_low <= 1.0:
             raise MissionConfigError("mission.battery_critical/battery_low: need critical <= low <= 1")
         if not 0 < self.land_xy_tolerance_m <= self.final_xy_tolerance_m:
@@ -683,6 +696,7 @@ class Mission:
         self._approach_fixed = False  # approaching a fixed ground point (an area filling the view)
         self._approach_since: float | None = None
         self._approach_yaw: float | None = None
+        self._approach_v: tuple[np.ndarray, float] | None = None  # last (v_xy, time) the approach commanded
         self._rerequest_pending = False
         self._hold_xy: np.ndarray | None = None
         self._hold_z: float | None = None
@@ -1300,6 +1314,7 @@ class Mission:
     def _enter_approach(self, resumed: bool = False, candidate: CandidateInfo | None = None,
                         ground_xy: np.ndarray | None = None, rerequest: bool = False, **_) -> None:
         if resumed:
+            self._approach_v = None  # it held: the ramp starts again from its velocity
             self._rerequest_pending = rerequest
             if rerequest:
                 self._tracking, self._track = False, None
@@ -1317,6 +1332,7 @@ class Mission:
         self._approach_origin_xy = None
         self._approach_since = self.now_s
         self._approach_yaw = self._yaw()
+        self._approach_v = None  # the last horizontal velocity commanded (the speed ramp)
         bbox = None if candidate is None or candidate.bbox_xywh is None else np.asarray(candidate.bbox_xywh, float)
         span = None if bbox is None or self._cands is None or ground_xy is None else \
             self._span(bbox, self._cands.width, self._cands.height)
@@ -1341,7 +1357,7 @@ class Mission:
         return None
 
     def _cut(self, bbox: np.ndarray, width: int, height: int) -> bool:
-        m = self.cfg.candidate_edge_margin_px
+        m = self.cfg.candidate_edge_margin_frac * width
         x, y, w, h = (float(v) for v in bbox)
         return self.cfg.approach_edge_cut and (x <= m or y <= m or x + w >= width - m or y + h >= height - m)
 
@@ -1576,6 +1592,7 @@ class Mission:
             self._rerequest()
         if tr is None or tr.state != "TRACKING" or not self._fresh(tr, c.track_max_age_s):
             self._velocity(np.zeros(3), self._approach_yaw)  # wait for the tracker, hovering
+            self._approach_v = None  # and speed up again from the vehicle's velocity
             return
         before = self._target_ground_xy
         if tr.offset_map is not None:  # a fixed ground point: latency and tilt taken out
@@ -1608,7 +1625,7 @@ class Mission:
     def _approach_to(self, off_map: np.ndarray) -> None:
         """Fly towards a ground offset (map axes), descending once near it; MAP when centred."""
         c = self.cfg
-        v_xy = clip_norm(c.approach_gain_per_s * off_map, c.approach_max_xy_speed_m_s)
+        v_xy = self._approach_ramp(clip_norm(c.approach_gain_per_s * off_map, c.approach_max_xy_speed_m_s))
         err = float(np.linalg.norm(off_map))
         h = self._height()
         if err <= c.approach_descent_gate_m:
@@ -1619,6 +1636,26 @@ class Mission:
             self._goto(MAP, f"centred over the area ({err:.2f} m) at {h:.1f} m")
             return
         self._velocity(np.array([v_xy[0], v_xy[1], vz]), self._approach_yaw)
+
+    def _approach_ramp(self, v_xy: np.ndarray) -> np.ndarray:
+        """The commanded horizontal velocity, its speed towards the area raised at most
+        approach_max_accel_m_s2 above the last command's (the vehicle's own velocity at the
+        approach's first command). Always in the servo's direction: motion elsewhere (a look at
+        another candidate) is not kept, and slowing down is not limited."""
+        a = self.cfg.approach_max_accel_m_s2
+        speed = float(np.linalg.norm(v_xy))
+        if a <= 0.0 or speed <= 0.0:
+            self._approach_v = (np.asarray(v_xy, float).copy(), self.now_s)
+            return v_xy
+        if self._approach_v is None:
+            v0 = self._tel.velocity_map[:2] if self._tel is not None else np.zeros(2)
+            self._approach_v = (np.asarray(v0, float).copy() if _finite(v0) else np.zeros(2), self.now_s)
+        v_prev, t_prev = self._approach_v
+        d = v_xy / speed
+        dt = min(max(self.now_s - t_prev, 0.0), 0.5)
+        v_xy = d * min(speed, max(0.0, float(np.dot(v_prev, d))) + a * dt)
+        self._approach_v = (v_xy.copy(), self.now_s)
+        return v_xy
 
     def _hold_here_velocity(self, descend_to_h: float | None = None, speed_m_s: float = 0.0) -> np.ndarray:
         """Velocity (3,) holding the phase's entry xy; height held at entry, or (with

@@ -247,6 +247,7 @@ def test_phase_names_are_the_schema_phases():
         ({"mapping_lost_action": "hover"}, "mapping_lost_action"),
         ({"gcs_lost_action": "land"}, "gcs_lost_action"),
         ({"descent_slow_m_s": 2.0}, "descent_slow_m_s"),
+        ({"candidate_edge_margin_frac": 0.5}, "candidate_edge_margin_frac"),
     ],
 )
 def test_config_refuses_bad_values_naming_the_key(values, key):
@@ -446,7 +447,7 @@ def test_search_from_low_climbs_in_place_before_flying_the_pattern():
     ],
 )
 def test_approach_velocity_is_gain_times_offset_in_map_axes(yaw, off_cam, expect_dir):
-    cfg = M.MissionConfig(**FAST)
+    cfg = M.MissionConfig(**FAST, approach_max_accel_m_s2=0.0)  # the speed ramp: its own test
     r = Rig(cfg, pos=np.array([0.0, 0.0, 20.0]), armed=True, in_air=True, yaw=yaw)
     r.alive("vision", "mapping")
     r.tick()
@@ -462,7 +463,7 @@ def test_approach_velocity_is_gain_times_offset_in_map_axes(yaw, off_cam, expect
 
 
 def test_approach_clips_speed_and_does_not_descend_when_far():
-    cfg = M.MissionConfig(**FAST)
+    cfg = M.MissionConfig(**FAST, approach_max_accel_m_s2=0.0)
     r = Rig(cfg, pos=np.array([0.0, 0.0, 20.0]), armed=True, in_air=True)
     r.alive("vision", "mapping")
     r.tick()
@@ -475,6 +476,48 @@ def test_approach_clips_speed_and_does_not_descend_when_far():
     direction = camera_offset_to_map(np.array([30.0, -40.0]), 0.0)
     assert np.dot(v[:2], direction) / (np.linalg.norm(v[:2]) * np.linalg.norm(direction)) == pytest.approx(1.0)
 
+
+
+@pytest.mark.parametrize("accel, moving_west", [(0.5, False), (0.5, True), (0.0, False)],
+                         ids=["ramp", "ramp_from_moving_away", "off"])
+def test_approach_speeds_up_gently_so_the_tilt_keeps_the_area_in_view(accel, moving_west):
+    """The camera is fixed to the body: the approach ramps its speed at approach_max_accel_m_s2
+    (a step to full speed tilts the view and pushed an area near the image edge out of it).
+    Always towards the area: a vehicle moving away (a look at another candidate) is not kept
+    moving away while the speed ramps. Slowing down is not ramped; 0 turns the ramp off."""
+    cfg = M.MissionConfig(**FAST, approach_max_accel_m_s2=accel)
+    r = Rig(cfg, pos=np.array([0.0, 0.0, 20.0]), armed=True, in_air=True)
+    r.alive("vision", "mapping")
+    r.tick()
+    off = np.array([0.0, -30.0])  # 30 m ahead (east): full speed wanted
+    r.send(candidates(r.t, [candidate(1, PAVED, 50.0, offset_m=off)]))
+    r.send(M.Tick(r.t))
+    assert r.phase == M.APPROACH
+    if moving_west:
+        r.vehicle.mode, r.vehicle.vel = "velocity", np.array([-1.5, 0.0, 0.0])
+    speeds = []
+    for _ in range(30):  # 3 s at 10 Hz, the track holding the area 30 m off
+        r.send(M.Track(r.t, "TRACKING", off, request_id=r.mission._request_id))
+        v = vel_cmds(r.tick())[-1].v_map
+        assert v[0] >= -1e-9 and abs(v[1]) < 1e-6, f"commanded {v[:2]}, not towards the area (east)"
+        speeds.append(float(np.linalg.norm(v[:2])))
+    vmax = cfg.approach_max_xy_speed_m_s
+    if accel == 0.0:
+        assert speeds[0] == pytest.approx(vmax), "no ramp: full speed at once"
+        return
+    steps = np.diff([0.0, *speeds])
+    assert np.all(steps <= accel * r.dt + 1e-9), f"sped up by more than {accel} m/s^2: {steps.max() / r.dt:.2f}"
+    assert speeds[-1] == pytest.approx(min(vmax, accel * 3.0), abs=0.06), speeds[-1]
+    for _ in range(15):  # 1.5 s more: full speed after vmax / accel = 4 s
+        r.send(M.Track(r.t, "TRACKING", off, request_id=r.mission._request_id))
+        speed = float(np.linalg.norm(vel_cmds(r.tick())[-1].v_map[:2]))
+    assert speed == pytest.approx(vmax), speed
+    # the vehicle is suddenly 1 m short of the area: the command drops to the servo's own at once
+    target = np.array([30.0, 0.0])  # where the first track put the area
+    r.vehicle.pos[:2] = target - [1.0, 0.0]
+    r.send(M.Track(r.t, "TRACKING", np.array([0.0, -1.0]), request_id=r.mission._request_id))
+    v = vel_cmds(r.tick())[-1].v_map
+    assert float(np.linalg.norm(v[:2])) == pytest.approx(cfg.approach_gain_per_s * 1.0, rel=1e-6)
 
 def test_approach_ignores_tracks_of_other_requests_and_hovers_without_track():
     r = Rig(M.MissionConfig(**FAST), pos=np.array([0.0, 0.0, 20.0]), armed=True, in_air=True)
@@ -741,16 +784,16 @@ def test_a_candidate_spanning_the_frame_is_approached_without_a_track(bbox):
     assert list(r.of(M.RequestTrack)[-1].bbox_xywh) == [300, 220, 40, 40]
 
 
-def _edge_scenario(cfg: M.MissionConfig, whole_within_m: float | None) -> Scenario:
-    """A paved area at (20, 10) whose box touches the left image edge until the vehicle is
-    within `whole_within_m` of it (None: always cut), as a region half out of view does."""
+def _edge_scenario(cfg: M.MissionConfig, whole_within_m: float | None, cut_x: int = 0) -> Scenario:
+    """A paved area at (20, 10) whose box lies `cut_x` px from the left image edge until the
+    vehicle is within `whole_within_m` of it (None: always), as a region half out of view does."""
     r = Scenario(cfg)
 
     def cands(q):
         if not q.publish_candidates:
             return None
         near = whole_within_m is not None and np.linalg.norm(q.target - q.vehicle.pos[:2]) <= whole_within_m
-        bbox = [200, 200, 60, 60] if near else [0, 200, 60, 60]
+        bbox = [200, 200, 60, 60] if near else [cut_x, 200, 60, 60]
         return candidates(q.t, [M.CandidateInfo(id=4, class_id=PAVED, area_px=3600, area_m2=60.0,
                                                 centroid_px=np.array([bbox[0] + 30.0, 230.0]),
                                                 bbox_xywh=np.array(bbox), offset_m=cam_offset(q, q.target))])
@@ -759,11 +802,13 @@ def _edge_scenario(cfg: M.MissionConfig, whole_within_m: float | None) -> Scenar
     return r
 
 
-def test_a_candidate_cut_by_the_image_edge_is_seen_whole_before_it_is_tracked():
+@pytest.mark.parametrize("cut_x", [0, 20], ids=["at_the_edge", "within_the_margin"])
+def test_a_candidate_cut_by_the_image_edge_is_seen_whole_before_it_is_tracked(cut_x):
     # a region half out of view: a track of its visible part slides as the rest comes in, so
     # SEARCH flies on towards it at search altitude and chooses it (and requests the track by
-    # its whole box) only once it is whole in view
-    r = _edge_scenario(M.MissionConfig(**FAST), whole_within_m=12.0)
+    # its whole box) only once it is whole in view. A box 20 px inside a 640 px frame is within
+    # the margin (4% of the width, 25.6 px): the approach's tilt would push it out of view
+    r = _edge_scenario(M.MissionConfig(**FAST), whole_within_m=12.0, cut_x=cut_x)
     r.to_phase(M.APPROACH)
     req = r.of(M.RequestTrack)
     assert req and list(req[-1].bbox_xywh) == [200, 200, 60, 60], "the track was requested on the cut box"
