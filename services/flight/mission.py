@@ -115,9 +115,9 @@ class MissionConfig:
     approach_gain_per_s: float = 0.6  # v_xy = gain * offset_m (map axes)
     approach_max_xy_speed_m_s: float = 2.0
     # the approach speeds up at most this fast (0: at once). The camera is fixed to the body, and
-    # a multirotor tilts by atan(a / g) to accelerate: a step to 2 m/s tilted the view ~7 deg and
-    # pushed an area chosen near the top edge out of it in 0.35 s (evaluation random 112: 45 px);
-    # at 0.5 m/s^2 the tilt stays under 3 deg. Slowing down is not limited (it is the servo's
+    # a multirotor tilts by atan(a / g) to accelerate: a step to 2 m/s moved the view 45 px (~7
+    # deg at ~6 px/deg) and pushed an area chosen near the top edge out of it in 0.35 s (random
+    # 112); at 0.5 m/s^2 the steady tilt is 2.9 deg (computed, not measured in flight). Slowing down is not limited (it is the servo's
     # own gain). A gimballed camera does not need it
     approach_max_accel_m_s2: float = 0.5
     approach_descent_speed_m_s: float = 1.0

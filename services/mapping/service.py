@@ -67,7 +67,7 @@ class LioSettings(StrictModel):
     # over random world 7 went 77 m sideways (ATE 76.6 m; default world 0.51 m), at 0.2 m 0.31 m
     # (0.18 m), and the height error fell 2-4x on every cluttered flight. 0.15 and 0.25-0.3 m
     # also end the divergence (0.9-1.8 m: x/y drift over the flat last metres, where the prior
-    # holds them in this service); 0.45 m leaves too few planes (tools/bench/eval_lio.py)
+    # holds them in this service); 0.45 m is worse than 0.2 on all 7 (tools/bench/eval_lio.py)
     plane_min_spread_m: float = Field(0.2, gt=0)
     map_radius_m: float = Field(80.0, gt=0)
     max_features: int = Field(2000, ge=50)

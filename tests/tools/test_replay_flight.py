@@ -111,5 +111,6 @@ def test_replayed_sensors_through_vision_and_mapping_choose_the_flights_site(tmp
     # Not against the live map's height: each mapping service takes its map origin from the
     # autopilot's estimate at its own first sweep, and the replay's first sweep comes seconds
     # before the live service's (the recorder starts first), while the simulated estimate's height
-    # bias walks 0.04 m/sqrt(s): the two maps' heights differ by that walk (0.29 m seen once)
+    # bias walks 0.04 m/sqrt(s): the two maps' heights differ by that walk (the likely cause of a
+    # 0.29 m miss seen once; the one run measured since differed by 0.6 mm)
     assert abs(best.position_m[2] - res2.target.position_m[2]) <= 0.15, (best.position_m, res2.target.position_m)
