@@ -48,6 +48,8 @@ from .sites import SiteSearchConfig, SiteSearchResult, search_sites
 
 log = logging.getLogger(__name__)
 
+WORKER_JOIN_S = 10.0  # at stop, how long the site search in flight may take to finish
+
 AXES = ("x", "y", "z", "roll", "pitch", "yaw")
 _LIO_AXIS_NAMES = {"x": "x", "y": "y", "z": "z", "rot_x": "roll", "rot_y": "pitch", "rot_z": "yaw"}
 
@@ -267,6 +269,7 @@ class MappingService(Service):
         self._map_stamp_ns = 0
         self._map_gen = 0  # bumped when the site map is dropped: a search of the old one is not published
         self._worker_busy = threading.Event()
+        self._worker: threading.Thread | None = None
         self._next_sites = self._next_snapshot = 0.0
         self.last_sites: msg.LandingSites | None = None
         self._reported_sweep_drops = 0
@@ -466,9 +469,19 @@ class MappingService(Service):
         if do_snap:
             self._next_snapshot = now + 1.0 / self.config.snapshot.rate_hz
         self._worker_busy.set()
-        threading.Thread(target=self._work, args=(pts, lab, conf, centre, self._map_stamp_ns, do_sites, do_snap, target,
-                                                  self._map_gen),
-                         name="sites", daemon=True).start()
+        self._worker = threading.Thread(target=self._work, args=(pts, lab, conf, centre, self._map_stamp_ns, do_sites,
+                                                                 do_snap, target, self._map_gen),
+                                        name="sites", daemon=True)
+        self._worker.start()
+
+    def teardown(self) -> None:
+        # the search in flight publishes its result before the session closes (a put on a closed
+        # session raises and would be logged as a failed search)
+        w = self._worker
+        if w is not None and w.is_alive():
+            w.join(timeout=WORKER_JOIN_S)
+            if w.is_alive():
+                log.warning("site search still running after %.0f s at stop; its result is dropped", WORKER_JOIN_S)
 
     def _on_flight_state(self, m: msg.FlightState) -> None:  # bus callback: store only
         self._flight_state = (time.monotonic(), m)
@@ -519,6 +532,9 @@ class MappingService(Service):
             if do_snap:
                 self.pub_map.put(self._snapshot(pts, lab, conf, map_stamp_ns))
         except Exception as e:  # a failed search is reported; the map is kept
+            if self.stop_event.is_set():  # the session closed under a search that outlived the stop
+                self.stats.count("site_search_cut_by_stop")
+                return
             self.stats.drop("site_search_error", repr(e))
             log.exception("site search failed")
         finally:

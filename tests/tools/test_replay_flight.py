@@ -8,9 +8,10 @@ flies. Then only what the vehicle's sensors and autopilot gave (`sensors/**` and
 (the first FlightState in FINAL), into a fresh vision service and a fresh mapping service on
 another router. The replayed system must choose the same class of ground, and the live mission's
 site, re-tested by name in the replayed map (as flight re-tests the site it lands on), must pass
-there and score within the score's noise of the best site the replayed mapping lists: over a
-flat pad many sites tie near the score's ceiling, so "the same site" is "a site as good as the
-ones the replayed system offers, where the live one was", not the same rank.
+there and be as smooth, as level and as stable as the best site the replayed mapping lists, within
+a fifth of each limit: over a flat pad many sites tie near the terms' floors, so "the same site" is
+"a site as good as the ones the replayed system offers, where the live one was", not the same rank
+or score.
 """
 
 from __future__ import annotations
@@ -97,16 +98,21 @@ def test_replayed_sensors_through_vision_and_mapping_choose_the_flights_site(tmp
                         mapping.semantic.confidence(), mapping.site_config, target=target, target_radius_m=0.0)
     assert res2.target is not None and res2.target_reason is None, (
         f"the flight's site {chosen.target_m} fails in the replayed map: {res2.target_reason}")
-    # as good as the sites the replayed system offers, within the score's noise: eq. 5 is a
-    # product of inverses with floors, and over a flat pad its slope term (a few tenths of a
-    # degree) is noise, so the score spreads by 2-3x among the sites of one map and between two
-    # maps that differ by a sweep. "Ranked among the listed top 20" failed once that way (the
-    # flight's site at 0.41 of the best, the 20th at 0.49); one the replayed map rejects fails
+    # as good as the best site the replayed system offers, term by term: within a fifth of each
+    # limit of the best one's roughness, slope and tipping torque. Not by the score: eq. 5 is a
+    # product of inverses with floors, and over a flat pad each term is near its floor and noise
+    # (sigma_z a few mm, slope a few tenths of a degree, torque 0.02-0.1 N m of a 1 N m limit), so
+    # the score spreads by 2-6x between sites of one flat pad. "Ranked in the listed top 20" failed
+    # once that way (0.41 of the best), "at least a quarter of the best's score" once (0.16: torque
+    # 0.10 against 0.018 N m, both a tenth of the limit or less); one the replayed map rejects fails
     # the check above
-    listed = got[-1].sites
-    assert res2.target.score >= 0.25 * best.score, (
-        f"the flight's site scores {res2.target.score:.3g} in the replayed map, under a quarter of the best "
-        f"({best.score:.3g} at {best.position_m}; {len(listed)} listed, last {listed[-1].score:.3g})")
+    cfg, t = mapping.site_config, res2.target
+    for name, got_v, best_v, limit in (("sigma_z_m", t.sigma_z_m, best.sigma_z_m, cfg.max_sigma_z_m),
+                                       ("slope_rad", t.alpha_rad, best.slope_rad, np.radians(cfg.max_slope_deg)),
+                                       ("torque_nm", t.torque_nm, best.torque_nm, cfg.torque_limit_nm)):
+        assert got_v <= best_v + 0.2 * limit, (
+            f"the flight's site is worse than the best replayed site in {name}: {got_v:.4g} against "
+            f"{best_v:.4g} (limit {limit:.4g}); flight's site {t}, best {best}")
     # on the same surface: the best replayed site and the flight's site, both in the replayed map.
     # Not against the live map's height: each mapping service takes its map origin from the
     # autopilot's estimate at its own first sweep, and the replay's first sweep comes seconds

@@ -211,3 +211,45 @@ def test_the_lio_plane_spread_reaches_the_pipeline(mapping):
     assert LioPipeline(svc._lio_config()).map.plane_min_spread_m == 0.12
     with pytest.raises(ValueError):
         LioSettings(plane_min_spread_m=0.0)
+
+
+def test_a_stop_lets_the_site_search_in_flight_publish_before_the_session_closes(tmp_path, client_settings,
+                                                                                 monkeypatch):
+    """A stop (SIGINT from systemd, a test's request_stop) that comes while a site search runs:
+    the search finishes and its sites reach the bus, instead of a put on the closed session being
+    logged as a failed search (seen at the end of the replay test)."""
+    import services.mapping.service as ms
+
+    real, running = ms.search_sites, threading.Event()
+
+    def slow_search(*a, **kw):  # a search over a big map, on a loaded machine
+        running.set()
+        time.sleep(1.5)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(ms, "search_sites", slow_search)
+    calib = Calibration(T_body_camera=T_BODY_CAMERA.tolist(), T_body_lidar=synth.T_BODY_LIDAR.tolist())
+    cpath = tmp_path / "calib.toml"
+    cpath.write_text(dump_toml(calib.model_dump(mode="json")))
+    svc = MappingService(MappingConfig(vehicle_id="mp", zenoh=client_settings, calibration=str(cpath),
+                                       sites={"rate_hz": 4.0, "search_radius_m": 12.0}))
+    th = threading.Thread(target=svc.run, daemon=True)
+    th.start()
+    traj = synth.Trajectory(t_hover=0.5, t_end=3.0, z0=10.0, z_end=8.0)
+    with open_session(client_settings) as s:
+        bus = Bus(s, Keys("mp"))
+        sites = Fifo(100)
+        bus.subscribe(MAPPING_SITES, sites.put)
+        synth.publish_descent(bus, traj, synth.cluttered_world(seed=3), K, PAVED, t1=3.0)
+        running.clear()
+        assert running.wait(10), f"no site search ran: {svc.stats.snapshot()}"
+        before = svc.stats.snapshot()[0].get("site_searches", 0)
+        sites.drain()
+        svc.request_stop()  # 1.5 s before the search in flight ends
+        th.join(timeout=15)
+        assert not th.is_alive()
+        time.sleep(0.5)
+        counts, drops, _ = svc.stats.snapshot()
+        assert counts.get("site_searches", 0) == before + 1, counts
+        assert "site_search_error" not in drops and "site_search_cut_by_stop" not in counts, (counts, drops)
+        assert sites.drain(), "the search in flight at the stop published nothing"
