@@ -16,6 +16,7 @@ on it (hazards.py) -> `mapping/hazards`, which the mission aborts on at once.
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from collections import deque
@@ -268,8 +269,12 @@ class MappingService(Service):
         self._last_odo: msg.Odometry | None = None
         self._map_stamp_ns = 0
         self._map_gen = 0  # bumped when the site map is dropped: a search of the old one is not published
+        # one long-lived thread runs the site searches and snapshots, one job at a time: a thread
+        # per job would give glibc a fresh malloc arena to fragment on each (the soak's RSS swing)
         self._worker_busy = threading.Event()
-        self._worker: threading.Thread | None = None
+        self._jobs: queue.Queue[tuple | None] = queue.Queue(maxsize=1)
+        self._worker = threading.Thread(target=self._work_loop, name="sites", daemon=True)
+        self._worker.start()
         self._next_sites = self._next_snapshot = 0.0
         self.last_sites: msg.LandingSites | None = None
         self._reported_sweep_drops = 0
@@ -469,19 +474,25 @@ class MappingService(Service):
         if do_snap:
             self._next_snapshot = now + 1.0 / self.config.snapshot.rate_hz
         self._worker_busy.set()
-        self._worker = threading.Thread(target=self._work, args=(pts, lab, conf, centre, self._map_stamp_ns, do_sites,
-                                                                 do_snap, target, self._map_gen),
-                                        name="sites", daemon=True)
-        self._worker.start()
+        self._jobs.put((pts, lab, conf, centre, self._map_stamp_ns, do_sites, do_snap, target, self._map_gen))
+
+    def _work_loop(self) -> None:
+        while (job := self._jobs.get()) is not None:
+            self._work(*job)
 
     def teardown(self) -> None:
         # the search in flight publishes its result before the session closes (a put on a closed
         # session raises and would be logged as a failed search)
-        w = self._worker
-        if w is not None and w.is_alive():
-            w.join(timeout=WORKER_JOIN_S)
-            if w.is_alive():
-                log.warning("site search still running after %.0f s at stop; its result is dropped", WORKER_JOIN_S)
+        w = getattr(self, "_worker", None)
+        if w is None or not w.is_alive():
+            return
+        try:
+            self._jobs.put(None, timeout=WORKER_JOIN_S)
+        except queue.Full:
+            pass
+        w.join(timeout=WORKER_JOIN_S)
+        if w.is_alive():
+            log.warning("site search still running after %.0f s at stop; its result is dropped", WORKER_JOIN_S)
 
     def _on_flight_state(self, m: msg.FlightState) -> None:  # bus callback: store only
         self._flight_state = (time.monotonic(), m)
