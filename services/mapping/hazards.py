@@ -27,10 +27,19 @@ class HazardConfig:
     min_points: int = 5  # in one sweep; fewer is noise
     cell_m: float = 0.25  # ground cells of the static record
     self_radius_m: float = 0.6  # returns this near the vehicle are its own gear or propellers
+    # What stood there is taken from the map out to radius_m + static_margin_m, and each such
+    # cell counts as static within static_slack_m: one sweep is registered against the map with
+    # some error (0.2-0.3 m measured in a FINAL transit at 30 m), and a parked car 2.2 m from the
+    # site, just outside the disc in the map, came in at 1.9 m in one sweep and aborted a landing
+    # (evaluation, default 120) when the record held only the disc and one cell of slack
+    static_margin_m: float = 1.0
+    static_slack_m: float = 0.5
 
     def __post_init__(self) -> None:
         if not (self.radius_m > 0 and self.min_height_m > 0 and self.cell_m > 0 and self.self_radius_m >= 0):
             raise ValueError(f"HazardConfig: radius, height and cell must be > 0, self radius >= 0: {self}")
+        if not (self.static_margin_m >= 0 and self.static_slack_m >= 0):
+            raise ValueError(f"HazardConfig: static margin and slack must be >= 0: {self}")
         if self.min_points < 1:
             raise ValueError(f"HazardConfig.min_points must be >= 1, got {self.min_points}")
 
@@ -52,28 +61,25 @@ class SiteWatch:
         self.site = np.asarray(site_xyz, dtype=np.float64).reshape(3).copy()
         if not np.all(np.isfinite(self.site)):
             raise ValueError(f"SiteWatch: site {site_xyz!r} is not finite")
-        self.n = int(np.ceil(cfg.radius_m / cfg.cell_m)) + 1  # cells each side of the centre
-        self.static = np.zeros((2 * self.n + 1, 2 * self.n + 1), dtype=bool)
+        # cells each side of the centre: the disc, the static margin and the slack
+        self.n = int(np.ceil((cfg.radius_m + cfg.static_margin_m + cfg.static_slack_m) / cfg.cell_m)) + 1
+        occupied = np.zeros((2 * self.n + 1, 2 * self.n + 1), dtype=bool)
         pts = np.asarray(map_points, dtype=np.float64).reshape(-1, 3)
-        tall = self._tall(pts)
+        tall = self._tall(pts, cfg.radius_m + cfg.static_margin_m)
         ij, ok = self._cells(pts[tall])
-        self.static[ij[ok, 0], ij[ok, 1]] = True
-        # one cell of slack: a static object's edge moves by the LiDAR's noise and the pose's error
-        s = self.static.copy()
-        s[1:, :] |= self.static[:-1, :]
-        s[:-1, :] |= self.static[1:, :]
-        s[:, 1:] |= self.static[:, :-1]
-        s[:, :-1] |= self.static[:, 1:]
-        self.static = s
+        occupied[ij[ok, 0], ij[ok, 1]] = True
+        # slack: a static object's edge moves by the LiDAR's noise and the sweep's pose error
+        self.static = _dilate(occupied, int(np.ceil(cfg.static_slack_m / cfg.cell_m - 1e-9)))
 
-    def _tall(self, pts: np.ndarray) -> np.ndarray:
+    def _tall(self, pts: np.ndarray, radius_m: float | None = None) -> np.ndarray:
         fin = np.all(np.isfinite(pts), axis=1)
         d = np.hypot(pts[:, 0] - self.site[0], pts[:, 1] - self.site[1])
-        return fin & (d <= self.cfg.radius_m) & (pts[:, 2] - self.site[2] > self.cfg.min_height_m)
+        r = self.cfg.radius_m if radius_m is None else radius_m
+        return fin & (d <= r) & (pts[:, 2] - self.site[2] > self.cfg.min_height_m)
 
     def _cells(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ij = np.floor((pts[:, :2] - self.site[:2]) / self.cfg.cell_m + 0.5).astype(np.int64) + self.n
-        ok = np.all((ij >= 0) & (ij < self.static.shape[0]), axis=1)
+        ok = np.all((ij >= 0) & (ij <= 2 * self.n), axis=1)
         return ij, ok
 
     def check(self, points_map: np.ndarray, labels: np.ndarray | None, vehicle_xyz: np.ndarray) -> Intrusion | None:
@@ -105,3 +111,15 @@ class SiteWatch:
         return Intrusion(kind=kind, position_m=np.array([c[0], c[1], self.site[2]]),
                          radius_m=float(np.hypot(*(p[:, :2] - c).T).max()), n_points=int(idx.size),
                          distance_m=float(np.hypot(p[:, 0] - self.site[0], p[:, 1] - self.site[1]).min()))
+
+
+def _dilate(grid: np.ndarray, k: int) -> np.ndarray:
+    """Each True cell spread to the cells within k cells of it (a disc of radius k)."""
+    out = grid.copy()
+    n0, n1 = grid.shape
+    for di in range(-k, k + 1):
+        for dj in range(-k, k + 1):
+            if (di or dj) and di * di + dj * dj <= k * k:
+                out[max(di, 0):n0 + min(di, 0), max(dj, 0):n1 + min(dj, 0)] |= \
+                    grid[max(-di, 0):n0 + min(-di, 0), max(-dj, 0):n1 + min(-dj, 0)]
+    return out

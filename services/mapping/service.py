@@ -150,13 +150,18 @@ class HazardSettings(StrictModel):
     min_height_m: float = Field(0.5, gt=0)
     min_points: int = Field(5, ge=1)
     self_radius_m: float = Field(0.6, ge=0)
+    # what stood there is read from the map this far beyond radius_m, and is static within
+    # static_slack_m of where the map has it (one sweep's pose error; hazards.py)
+    static_margin_m: float = Field(1.0, ge=0)
+    static_slack_m: float = Field(0.5, ge=0)
     # the watch (and its record of what stood there already) is kept while the target moves less
     # than this (the re-test's refinements); a target farther off is a new site and a new watch
     rewatch_distance_m: float = Field(1.5, gt=0)
 
     def core(self) -> HazardConfig:
         return HazardConfig(radius_m=self.radius_m, min_height_m=self.min_height_m, min_points=self.min_points,
-                            self_radius_m=self.self_radius_m)
+                            self_radius_m=self.self_radius_m, static_margin_m=self.static_margin_m,
+                            static_slack_m=self.static_slack_m)
 
 
 class SnapshotSettings(StrictModel):
@@ -412,7 +417,7 @@ class MappingService(Service):
         site = target[0]
         if self._watch is None or np.linalg.norm(self._watch.site[:2] - site[:2]) > h.rewatch_distance_m:
             pts = self.semantic.points()
-            near = np.hypot(pts[:, 0] - site[0], pts[:, 1] - site[1]) <= h.radius_m + 0.5
+            near = np.hypot(pts[:, 0] - site[0], pts[:, 1] - site[1]) <= h.radius_m + h.static_margin_m + 0.5
             self._watch = SiteWatch(site, pts[near], h.core())
             log.info("watching the site at %s for intrusions", np.round(site, 2).tolist())
         hit = self._watch.check(points_map, labels, vehicle_xyz)

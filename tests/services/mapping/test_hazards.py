@@ -68,11 +68,49 @@ def test_what_is_not_an_intrusion(case):
     assert watch.check(np.concatenate([sweep, extra]), None, VEHICLE) is None, case
 
 
+def box(rng, lo, hi, n=400, base=SITE[2], height=1.5):
+    """Returns off the top and sides of a parked car: an x-y box from lo to hi, `height` tall."""
+    p = np.stack([rng.uniform(lo[0], hi[0], n), rng.uniform(lo[1], hi[1], n), base + rng.uniform(0, height, n)], 1)
+    p[: n // 2, 2] = base + height  # half on its roof
+    return p
+
+
+@pytest.mark.parametrize("shift_m", [0.0, 0.3, 0.45])
+def test_a_parked_car_just_outside_the_disc_is_static_when_a_sweep_brings_it_in(shift_m):
+    """Evaluation, default 120: a car 2.2 m from the site (outside the 2 m disc in the map) came in
+    at 1.9 m in one sweep registered ~0.3 m off during the FINAL transit at 30 m, and the landing
+    was aborted. What stood just outside the disc is static too, within the slack of a sweep's pose
+    error; a person walking in beside that car is still new."""
+    rng = np.random.default_rng(4)
+    lo, hi = SITE[:2] + [2.2, -1.0], SITE[:2] + [4.0, 1.0]
+    watch = SiteWatch(SITE, np.concatenate([ground(rng, radius=4.5, n=8000), box(rng, lo, hi)]))
+    moved = np.array([shift_m, 0.0])  # the sweep's registration error, towards the site
+    sweep = np.concatenate([ground(rng, n=2000), box(rng, lo - moved, hi - moved, n=300)])
+    assert watch.check(sweep, None, VEHICLE) is None, f"the parked car, {shift_m} m off, taken for an intrusion"
+    person = column(rng, SITE[:2] + [1.2, 0.0], n=50)  # 1 m in front of the car
+    hit = watch.check(np.concatenate([sweep, person]), None, VEHICLE)
+    assert hit is not None and 1.0 < hit.distance_m < 1.3 and hit.n_points >= 25, hit
+
+
+def test_without_the_static_margin_the_shifted_car_is_an_intrusion():
+    """The control: the record of the disc alone with one cell of slack (the old watch) takes the
+    car for an intrusion, so the test above shows the margin at work."""
+    rng = np.random.default_rng(4)
+    lo, hi = SITE[:2] + [2.2, -1.0], SITE[:2] + [4.0, 1.0]
+    watch = SiteWatch(SITE, np.concatenate([ground(rng, radius=4.5, n=8000), box(rng, lo, hi)]),
+                      HazardConfig(static_margin_m=0.0, static_slack_m=0.25))
+    sweep = np.concatenate([ground(rng, n=2000), box(rng, lo - [0.3, 0], hi - [0.3, 0], n=300)])
+    hit = watch.check(sweep, None, VEHICLE)
+    assert hit is not None and 1.85 < hit.distance_m < 2.0, hit
+
+
 def test_bad_config_and_site_are_refused():
     with pytest.raises(ValueError):
         HazardConfig(min_points=0)
     with pytest.raises(ValueError):
         HazardConfig(radius_m=0)
+    with pytest.raises(ValueError):
+        HazardConfig(static_slack_m=-0.1)
     with pytest.raises(ValueError):
         SiteWatch(np.array([np.nan, 0, 0]), np.zeros((0, 3)))
 
