@@ -24,7 +24,8 @@ Failsafes: vision gone -> HOLD, then climb and search again; mapping gone -> HOL
 place or return (``mapping_lost_action``); track LOST -> HOLD until TRACKING again (then
 APPROACH resumes), else search elsewhere; no site in time -> search elsewhere, after
 ``max_search_rounds`` return; autopilot link lost -> report and send nothing to the vehicle;
-battery low -> land at the best known site now (or in place); operator commands
+battery low -> land at the best known site now (or in place), and if that site fails, the next
+usable one or home (no new search); operator commands
 (``shared_schema.messages.COMMANDS``). Every phase has a timeout in the config.
 
 A Land command is a handover: the autopilot finishes the touchdown (PX4 land mode), the
@@ -676,6 +677,7 @@ class Mission:
         self._gcs_gone_since: float | None = None  # every ground station gone since (mission clock)
         self.link_ok = True
         self._battery_action_done = False
+        self._battery_low = False  # the low-battery landing is on: no new search, home if no site
         # phase context
         self._hold_kind: str | None = None
         self._resume: str | None = None
@@ -1124,7 +1126,7 @@ class Mission:
             self._leave_tracking()
             self._goto(FINAL, f"battery critical ({b:.0%}): land in place", site=None)
         elif b <= self.cfg.battery_low:
-            self._battery_action_done = True
+            self._battery_action_done = self._battery_low = True
             if self.phase == FINAL:
                 return  # already landing
             self._leave_tracking()
@@ -1218,11 +1220,15 @@ class Mission:
             self._goto(RETURN, f"{why}: returning")
 
     def _search_elsewhere(self, reason: str, force: bool = False) -> None:
-        """Mark the current area as failed, climb and search on (or return after the last round)."""
+        """Mark the current area as failed, climb and search on (or return after the last round,
+        or with the battery low)."""
         self._leave_tracking()
         if self._target_ground_xy is not None:
             self._excluded_areas.append(self._target_ground_xy.copy())
             self._target_ground_xy = None
+        if self._battery_low:  # too little left for a new search: home, where it took off
+            self._goto(RETURN, f"{reason}; battery low, returning home")
+            return
         if self._search_round >= self.cfg.max_search_rounds:
             self._goto(RETURN, f"{reason}; {self._search_round} search rounds done, returning")
             return
@@ -1686,6 +1692,10 @@ class Mission:
         if self._proposed is None:
             s = self._sites
             best = self._best_site(s.sites) if self._fresh(s, c.sites_max_age_s) else None
+            if best is None and self._battery_low and s is not None and s.now_s > self._phase_since:
+                # a site list made since SELECT began has nothing usable: no waiting out the timeout
+                self._goto(RETURN, "no usable site; battery low, returning home")
+                return
             if best is not None:
                 if not c.require_approval:
                     self._goto(FINAL, f"site chosen (score {best.score:.3g})", site=best)

@@ -1243,6 +1243,39 @@ def test_battery_low_lands_at_best_known_site_now():
     r.run_until(lambda r: r.phase in (M.LANDED, M.DISARMED), 200, "down")
 
 
+@pytest.mark.parametrize("battery", [0.2, 0.9])
+def test_a_low_battery_landing_whose_site_fails_goes_home_instead_of_searching(battery):
+    """The soak (sessions 9-11): battery low at 25% -> FINAL onto the best known site, which failed
+    mapping's re-test (rough); the mission then waited out SELECT's 30 s and started a new search
+    round on what was left of the battery. With the battery low it returns home as soon as a
+    fresh site list has nothing usable; with the battery fine (the control, the abort made by
+    hand) it waits for a site and then searches again as before."""
+    r = Scenario()
+    r.to_phase(M.APPROACH)
+    r.run(2)
+    if battery < 0.25:
+        r.vehicle.battery = battery
+        r.tick()
+        assert r.phase == M.FINAL and "battery low" in r.mission.reason, r.mission.reason
+    else:
+        r.to_phase(M.FINAL)
+    r.publish_sites = False  # the only site fails its re-test
+    for _ in range(2):
+        r.send(M.LandingSites(r.t, [M.Site(r.site_lio(), 10.0)], n_map_points=5000,
+                              target_query=r.mission._site.position.copy(), target=None, target_reason="rough"))
+    assert r.phase == M.ABORTED and "re-test" in r.mission.reason, r.mission.reason
+    r.publish_sites = True  # still listed: excluded after the abort
+    r.run_until(lambda r: r.phase == M.SELECT, 60, "abort climb")
+    t0 = r.t
+    r.run_until(lambda r: r.phase != M.SELECT, 60, "out of SELECT")
+    if battery < 0.25:
+        assert r.phase == M.RETURN and "battery low" in r.mission.reason, r.mission.reason
+        assert r.t - t0 <= 1.0, f"{r.t - t0:.1f} s in SELECT with the battery low"
+        assert r.of(M.ReturnToLaunch)
+    else:
+        assert r.phase == M.SEARCH and r.t - t0 >= r.cfg.select_timeout_s - 0.5, (r.phase, r.mission.reason)
+
+
 @pytest.mark.parametrize("battery, known_site", [(0.2, False), (0.1, True)])
 def test_battery_low_without_site_or_critical_lands_in_place(battery, known_site):
     r = Scenario()
