@@ -288,7 +288,8 @@ def write_configs(out: Path, opts: TrialOptions, endpoint: str, mav_port: int) -
                vehicle={"wind_mps": list(opts.wind_mps), "gust_std_mps": opts.gust_std_mps})
     if opts.seed is not None:
         sim["seed"] = opts.seed
-    sim.update(opts.sim)
+    for k, v in opts.sim.items():
+        sim[k] = {**sim.get(k, {}), **v} if isinstance(v, dict) else v
     vision = dict(common, calibration=str(calib),
                   **{"segmentation": {"intra_op_threads": 1}, "tracker": {"intra_op_threads": 1}})
     for k, v in opts.vision.items():

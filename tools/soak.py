@@ -47,6 +47,13 @@ MEMORY_GROWTH_LIMIT = 0.05
 SOAK_MISSION = {"candidate_min_area_m2": 1e9, "candidate_min_area_px": 10**9, "search_extent_m": 20.0,
                 "search_leg_m": 5.0, "max_xy_speed_m_s": 0.15, "search_timeout_s": 1e6}
 
+def soak_battery_mah(total_s: float) -> float:
+    """The simulated battery for a soak of total_s: the default 5000 mAh reaches the mission's
+    25% low-battery landing after ~620 s of this search (sessions 9-11), which ends the steady
+    load; twice what the run needs, as a tethered or swapped-battery test would give."""
+    return 5000.0 * max(1.0, 2.0 * total_s / 620.0)
+
+
 def rss_bytes(pid: int) -> int | None:
     """Resident set size of a process (VmRSS), None when it is gone."""
     try:
@@ -192,9 +199,12 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     sampler = Sampler(args.sample_s)
     t0 = time.time()
+    total_s = args.warmup_s + 60 * args.minutes
     res = run_trial(out / "run", TrialOptions(scenario=args.scenario, seed=args.seed, mission=SOAK_MISSION,
-                                             timeout_s=args.warmup_s + 60 * args.minutes, print_phases=True,
-                                             sim={"render": args.render}, mapping=args.mapping, on_poll=sampler))
+                                             timeout_s=total_s, print_phases=True,
+                                             sim={"render": args.render,
+                                                  "vehicle": {"battery_capacity_mah": soak_battery_mah(total_s)}},
+                                             mapping=args.mapping, on_poll=sampler))
     phases = [ph for _, ph, _ in res.phases]
     if res.outcome != "timeout" or "SEARCH" not in phases:
         log.error("the soak flight did not stay up searching: %s, phases %s", res.outcome, phases)

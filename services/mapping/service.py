@@ -274,8 +274,9 @@ class MappingService(Service):
         self._last_odo: msg.Odometry | None = None
         self._map_stamp_ns = 0
         self._map_gen = 0  # bumped when the site map is dropped: a search of the old one is not published
-        # one long-lived thread runs the site searches and snapshots, one job at a time: a thread
-        # per job would give glibc a fresh malloc arena to fragment on each (the soak's RSS swing)
+        # one long-lived thread runs the site searches and snapshots, one job at a time, and stop
+        # joins it (a thread per job was left running past the session's close). One soak with
+        # it swung half as wide as before; MALLOC_ARENA_MAX=2 did not narrow it (BENCHMARKS.md)
         self._worker_busy = threading.Event()
         self._jobs: queue.Queue[tuple | None] = queue.Queue(maxsize=1)
         self._worker = threading.Thread(target=self._work_loop, name="sites", daemon=True)

@@ -36,6 +36,28 @@ def test_trial_configs_load_with_each_service_class(tmp_path):
     assert load_config(files["vision"], VisionConfig).calibration == mapping.calibration is not None
 
 
+def test_a_trials_sim_overrides_merge_with_its_wind_and_reach_the_vehicle(tmp_path):
+    """The soak sizes the simulated battery (`sim.vehicle.battery_capacity_mah`) on a trial that
+    also has wind: both reach the simulator's config, and the capacity the vehicle server."""
+    from tools.sim.mavlink_vehicle import ServerConfig, SimVehicleServer
+    from tools.sim.runner import SimConfig
+    from tools.sim.vehicle import MultirotorSim
+    from tools.soak import soak_battery_mah
+
+    opts = TrialOptions(scenario="default", seed=3, wind_mps=(2.0, -1.0, 0.0),
+                        sim={"render": "thread", "vehicle": {"battery_capacity_mah": soak_battery_mah(720.0)}})
+    cfg = load_config(write_configs(tmp_path, opts, "tcp/127.0.0.1:7999", 14600)["sim"], SimConfig)
+    assert cfg.vehicle.wind_mps == (2.0, -1.0, 0.0) and cfg.render == "thread"
+    # the soaks drew ~3750 mAh in 618 s of this search (75% of 5000): the soak's battery keeps
+    # over the mission's 25% low mark to the end, with margin
+    drawn = 3750.0 / 618.0 * 720.0
+    assert 1.0 - drawn / cfg.vehicle.battery_capacity_mah > 0.5, cfg.vehicle.battery_capacity_mah
+    server = SimVehicleServer(MultirotorSim(lambda x, y: 0.0), ServerConfig(battery_capacity_mah=cfg.vehicle.battery_capacity_mah))
+    assert server.battery.capacity_mah == cfg.vehicle.battery_capacity_mah
+    assert load_config(write_configs(tmp_path / "b", TrialOptions(), "tcp/127.0.0.1:7999", 14600)["sim"],
+                       SimConfig).vehicle.battery_capacity_mah == 5000.0
+
+
 def test_suite_mixes_random_adversarial_and_wind():
     s = suite(30)
     names = [o.scenario for o in s]

@@ -788,6 +788,7 @@ class ServerConfig:
     params: dict[str, float] = field(default_factory=dict)
     stream_rates_hz: dict[str, float] = field(default_factory=dict)
     max_catchup_s: float = 0.25
+    battery_capacity_mah: float = 5000.0
 
 
 class SimVehicleServer:
@@ -815,7 +816,7 @@ class SimVehicleServer:
         self.sim = sim
         self.config = config or ServerConfig()
         self.autopilot = Px4LikeAutopilot(sim, self.config.geo, self.config.params)
-        self.battery = BatteryModel()
+        self.battery = BatteryModel(capacity_mah=self.config.battery_capacity_mah)
         self.step_callback = step_callback
         self.dt_s = 1.0 / self.config.physics_rate_hz
         self._mav = M.MAVLink(None, srcSystem=self.config.system_id, srcComponent=self.config.component_id)

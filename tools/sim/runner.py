@@ -53,6 +53,7 @@ class VehicleSettings(ServiceConfig.__base__):  # StrictModel
     gust_std_mps: float = Field(0.0, ge=0.0)
     gust_tau_s: float = Field(2.0, gt=0.0)
     gnss: str = Field("default", pattern="^(default|perfect)$")
+    battery_capacity_mah: float = Field(5000.0, gt=0)  # 4S LiPo; ~10 min of flight to 25% here
 
 
 class SimConfig(ServiceConfig):
@@ -220,7 +221,8 @@ class SimService(Service):
         # catch up up to 2 s of physics after a stall rather than skip it: a real vehicle does
         # not pause when the computer watching it does (0.25 s skipped 8 s in 100 s on 2 cores)
         self.server = SimVehicleServer(self.sim, ServerConfig(target_host=cfg.mavlink_host, target_port=cfg.mavlink_port,
-                                                              max_catchup_s=2.0),
+                                                              max_catchup_s=2.0,
+                                                              battery_capacity_mah=cfg.vehicle.battery_capacity_mah),
                                        step_callback=self.truthbuf.add)
         self.server.open()
         self.truthbuf.add(self.sim.truth())
