@@ -273,6 +273,12 @@ def _area_centre(safemap, x: float, y: float) -> tuple[float, float] | None:
     return float(xs[ix_all[j]]), float(ys[iy_all[j]])
 
 
+def _overlay(base: dict[str, Any], over: dict[str, Any]) -> None:
+    """A trial's overrides onto a service's config: a table merges one level deep, the rest replaces."""
+    for k, v in over.items():
+        base[k] = {**base.get(k, {}), **v} if isinstance(v, dict) else v
+
+
 def write_configs(out: Path, opts: TrialOptions, endpoint: str, mav_port: int) -> dict[str, Path]:
     cfgdir = out / "config"
     cfgdir.mkdir(parents=True, exist_ok=True)
@@ -288,19 +294,16 @@ def write_configs(out: Path, opts: TrialOptions, endpoint: str, mav_port: int) -
                vehicle={"wind_mps": list(opts.wind_mps), "gust_std_mps": opts.gust_std_mps})
     if opts.seed is not None:
         sim["seed"] = opts.seed
-    for k, v in opts.sim.items():
-        sim[k] = {**sim.get(k, {}), **v} if isinstance(v, dict) else v
+    _overlay(sim, opts.sim)
     vision = dict(common, calibration=str(calib),
                   **{"segmentation": {"intra_op_threads": 1}, "tracker": {"intra_op_threads": 1}})
-    for k, v in opts.vision.items():
-        vision[k] = {**vision.get(k, {}), **v} if isinstance(v, dict) else v
+    _overlay(vision, opts.vision)
     # the site search's vehicle footprint is the simulated vehicle's (the truth's safe-landing disc)
     from services.mapping.service import SitesSettings
 
     mapping = dict(common, calibration=str(calib),
                    sites={"search": {**SitesSettings().search, "footprint_radius_m": float(scn.landing.footprint_radius_m)}})
-    for k, v in opts.mapping.items():
-        mapping[k] = {**mapping.get(k, {}), **v} if isinstance(v, dict) else v
+    _overlay(mapping, opts.mapping)
     flight = dict(common, mission={**DEMO_MISSION, **opts.mission},
                   vehicle={"connection_url": f"udpin://0.0.0.0:{mav_port}"})
     for name, data in (("sim", sim), ("vision", vision), ("mapping", mapping), ("flight", flight)):

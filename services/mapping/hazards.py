@@ -8,7 +8,7 @@ that tall when the watch began (what the map held then is static: a bush beside 
 the site search accepted is not a hazard), are an intrusion. The mapping service publishes it on
 `mapping/hazards` and the mission aborts at once.
 
-Pure numpy: arrays in, arrays out; no I/O, no clocks.
+Pure numpy (and scipy.ndimage): arrays in, arrays out; no I/O, no clocks.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import binary_dilation
 
 from shared_schema.classes import PERSON, VEHICLE
 
@@ -113,13 +114,10 @@ class SiteWatch:
                          distance_m=float(np.hypot(p[:, 0] - self.site[0], p[:, 1] - self.site[1]).min()))
 
 
+
 def _dilate(grid: np.ndarray, k: int) -> np.ndarray:
     """Each True cell spread to the cells within k cells of it (a disc of radius k)."""
-    out = grid.copy()
-    n0, n1 = grid.shape
-    for di in range(-k, k + 1):
-        for dj in range(-k, k + 1):
-            if (di or dj) and di * di + dj * dj <= k * k:
-                out[max(di, 0):n0 + min(di, 0), max(dj, 0):n1 + min(dj, 0)] |= \
-                    grid[max(-di, 0):n0 + min(-di, 0), max(-dj, 0):n1 + min(-dj, 0)]
-    return out
+    if k <= 0:
+        return grid.copy()
+    d = np.arange(-k, k + 1)
+    return binary_dilation(grid, structure=d[:, None] ** 2 + d[None, :] ** 2 <= k * k)

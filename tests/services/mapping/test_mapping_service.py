@@ -33,14 +33,17 @@ T_BODY_CAMERA = np.array([[0, -1, 0, 0], [-1, 0, 0, 0], [0, 0, -1, -0.05], [0, 0
 K = np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]])
 
 
-@pytest.fixture
-def mapping(tmp_path, client_settings):
+def _config(tmp_path, client_settings) -> MappingConfig:
     calib = Calibration(T_body_camera=T_BODY_CAMERA.tolist(), T_body_lidar=synth.T_BODY_LIDAR.tolist())
     cpath = tmp_path / "calib.toml"
     cpath.write_text(dump_toml(calib.model_dump(mode="json")))
-    cfg = MappingConfig(vehicle_id="mp", zenoh=client_settings, calibration=str(cpath),
-                        sites={"rate_hz": 4.0, "search_radius_m": 12.0}, snapshot={"rate_hz": 2.0})
-    svc = MappingService(cfg)
+    return MappingConfig(vehicle_id="mp", zenoh=client_settings, calibration=str(cpath),
+                         sites={"rate_hz": 4.0, "search_radius_m": 12.0}, snapshot={"rate_hz": 2.0})
+
+
+@pytest.fixture
+def mapping(tmp_path, client_settings):
+    svc = MappingService(_config(tmp_path, client_settings))
     t = threading.Thread(target=svc.run, daemon=True)
     t.start()
     yield svc
@@ -228,11 +231,7 @@ def test_a_stop_lets_the_site_search_in_flight_publish_before_the_session_closes
         return real(*a, **kw)
 
     monkeypatch.setattr(ms, "search_sites", slow_search)
-    calib = Calibration(T_body_camera=T_BODY_CAMERA.tolist(), T_body_lidar=synth.T_BODY_LIDAR.tolist())
-    cpath = tmp_path / "calib.toml"
-    cpath.write_text(dump_toml(calib.model_dump(mode="json")))
-    svc = MappingService(MappingConfig(vehicle_id="mp", zenoh=client_settings, calibration=str(cpath),
-                                       sites={"rate_hz": 4.0, "search_radius_m": 12.0}))
+    svc = MappingService(_config(tmp_path, client_settings))
     th = threading.Thread(target=svc.run, daemon=True)
     th.start()
     traj = synth.Trajectory(t_hover=0.5, t_end=3.0, z0=10.0, z_end=8.0)
