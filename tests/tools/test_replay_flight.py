@@ -19,11 +19,10 @@ from __future__ import annotations
 import threading
 import time
 
-import numpy as np
 import pytest
+from support.sites_check import assert_as_good, retest
 
 from services.mapping.service import MappingConfig, MappingService
-from services.mapping.sites import search_sites
 from services.runtime import Bus, Fifo, open_session
 from services.runtime.config import load_config
 from services.vision.service import VisionConfig, VisionService
@@ -93,26 +92,17 @@ def test_replayed_sensors_through_vision_and_mapping_choose_the_flights_site(tmp
     assert best.class_id == chosen.target_class_id, (
         f"replayed best site is class {best.class_id} at {best.position_m}, the flight chose class "
         f"{chosen.target_class_id} at {chosen.target_m}")
-    target = (np.asarray(chosen.target_m, float), int(chosen.target_class_id))
-    res2 = search_sites(mapping.semantic.points().astype(np.float64), mapping.semantic.best_label(),
-                        mapping.semantic.confidence(), mapping.site_config, target=target, target_radius_m=0.0)
+    res2 = retest(mapping, chosen.target_m, chosen.target_class_id)
     assert res2.target is not None and res2.target_reason is None, (
         f"the flight's site {chosen.target_m} fails in the replayed map: {res2.target_reason}")
     # as good as the best site the replayed system offers, term by term: within a fifth of each
-    # limit of the best one's roughness, slope and tipping torque. Not by the score: eq. 5 is a
-    # product of inverses with floors, and over a flat pad each term is near its floor and noise
-    # (sigma_z a few mm, slope a few tenths of a degree, torque 0.02-0.1 N m of a 1 N m limit), so
-    # the score spreads by 2-6x between sites of one flat pad. "Ranked in the listed top 20" failed
-    # once that way (0.41 of the best), "at least a quarter of the best's score" once (0.16: torque
-    # 0.10 against 0.018 N m, both a tenth of the limit or less); one the replayed map rejects fails
-    # the check above
-    cfg, t = mapping.site_config, res2.target
-    for name, got_v, best_v, limit in (("sigma_z_m", t.sigma_z_m, best.sigma_z_m, cfg.max_sigma_z_m),
-                                       ("slope_rad", t.alpha_rad, best.slope_rad, np.radians(cfg.max_slope_deg)),
-                                       ("torque_nm", t.torque_nm, best.torque_nm, cfg.torque_limit_nm)):
-        assert got_v <= best_v + 0.2 * limit, (
-            f"the flight's site is worse than the best replayed site in {name}: {got_v:.4g} against "
-            f"{best_v:.4g} (limit {limit:.4g}); flight's site {t}, best {best}")
+    # limit of the best one's roughness, slope and tipping torque. Not by the score: over a flat
+    # pad each term is near its floor and noise (sigma_z a few mm, slope a few tenths of a degree,
+    # torque 0.02-0.1 N m of a 1 N m limit), so the score spreads by 2-6x between sites of one
+    # pad. "Ranked in the listed top 20" failed once that way (0.41 of the best), "at least a
+    # quarter of the best's score" once (0.16: torque 0.10 against 0.018 N m); one the replayed
+    # map rejects fails the check above
+    assert_as_good(res2.target, best, mapping.site_config, "the flight's site")
     # on the same surface: the best replayed site and the flight's site, both in the replayed map.
     # Not against the live map's height: each mapping service takes its map origin from the
     # autopilot's estimate at its own first sweep, and the replay's first sweep comes seconds

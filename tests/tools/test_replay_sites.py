@@ -19,9 +19,9 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "services" / "mapping" / "lio"))
 import lio_synth as synth  # noqa: E402
+from support.sites_check import assert_as_good, retest  # noqa: E402
 
 from services.mapping.service import MappingConfig, MappingService  # noqa: E402
-from services.mapping.sites import search_sites  # noqa: E402
 from services.runtime import Bus, Fifo, open_session  # noqa: E402
 from services.runtime.calibration import Calibration  # noqa: E402
 from services.runtime.config import dump_toml  # noqa: E402
@@ -94,17 +94,14 @@ def test_replayed_flight_chooses_the_same_site(tmp_path, client_settings):
     assert again.class_id == live.class_id == PAVED
     # the same choice up to a tie. Over this flat ground dozens of spots reach the score's
     # ceiling and the replay may list any of them first, so the replayed best is re-tested by
-    # name in the live service's own map (as flight re-tests the site it lands on): it must pass
-    # there itself (a distance to the nearest listed live site failed fresh-clone CI at 0.89 m:
-    # the two maps differ by a sweep or two), and score high enough to be among the live
-    # service's listed sites
-    res = search_sites(svc.semantic.points().astype(np.float64), svc.semantic.best_label(),
-                       svc.semantic.confidence(), svc.site_config,
-                       target=(np.asarray(again.position_m), again.class_id), target_radius_m=0.0)
+    # name in the live service's own map, as flight re-tests the site it lands on (its radius and
+    # hysteresis): it must pass there (a distance to the nearest listed live site failed
+    # fresh-clone CI at 0.89 m: the two maps differ by a sweep or two)
+    res = retest(svc, again.position_m, again.class_id)
     assert res.target is not None and res.target_reason is None, (
         f"replayed best site {again.position_m} fails in the live map: {res.target_reason}")
-    # listed among the live sites, not within 10% of the best: eq. 5's score spreads several
-    # times between two maps a sweep apart (fresh-clone CI: 7.2e5 against 1.15e6, the torque
-    # term 0.032 vs 0.012 Nm)
-    assert res.target.score >= live_sites[-1].score, (res.target.score, live.score, live_sites[-1].score)
+    # as good as the live service's best, term by term (within a fifth of each limit): "among the
+    # listed live sites by score" held until eq. 5's spread over a flat pad (7.2e5 against 1.15e6
+    # once, the torque term 0.032 vs 0.012 N m) made it a coin toss
+    assert_as_good(res.target, live, svc.site_config, "the replayed best site")
     assert abs(again.position_m[2] - live.position_m[2]) <= 0.1
