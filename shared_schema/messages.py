@@ -303,9 +303,12 @@ class LandingSite(Message):
     yaw_rad: float
     n_points: int
     edge_distance_m: float
+    # the highest mapped point (map z) in the corridor from LandingSites.transit_from_m to this
+    # site; None when the corridor is not mapped well enough to say (services/mapping/transit.py)
+    transit_top_m: float | None = None
 
 
-@message("landing_sites", 2)
+@message("landing_sites", 3)
 class LandingSites(Message):
     """Top sites, best first; and the re-test of the site flight is landing on (its FlightState
     target), whatever its rank: `target` is None with `target_reason` when it no longer passes."""
@@ -319,6 +322,7 @@ class LandingSites(Message):
     target_query_m: Annotated[np.ndarray, Arr(F8, (3,))] | None = None  # the FlightState target tested
     target: LandingSite | None = None  # the passing candidate nearest the target (itself when it passes)
     target_reason: str | None = None  # the test the target itself failed; None when it passes
+    transit_from_m: Annotated[np.ndarray, Arr(F8, (3,))] | None = None  # where the corridors start (the vehicle)
 
 
 @message("hazard")

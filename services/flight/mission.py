@@ -156,6 +156,12 @@ class MissionConfig:
     # place, fly over, descend (a level flight at mapping height flew into a tree crown, eval)
     final_transit_min_dist_m: float = 3.0
     final_transit_alt_m: float = 0.0  # above home; 0: search_alt_m (the height flown clear of all)
+    # ... unless mapping's corridor to the site is mapped and all of it lies at least this far
+    # below the vehicle: then the transit is flown level at the height FINAL starts at (0: always
+    # climb). Only "below the vehicle" counts: the down-looking LiDAR sees nothing above its own
+    # height, so a top near it may be the edge of the view, not of the thing (a tree crown)
+    final_transit_level_clearance_m: float = 3.0
+    final_transit_from_tolerance_m: float = 2.0  # the corridor starts this close to the vehicle or is not used
     descent_fast_m_s: float = 1.2
     descent_slow_m_s: float = 0.3
     descent_fast_height_m: float = 8.0  # full speed above, slow below descent_slow_height_m
@@ -405,6 +411,10 @@ class Site:
     score: float
     yaw_rad: float = math.nan
     class_id: int | None = None
+    # mapping's corridor to the site: its highest mapped point (map z; None: not mapped enough to
+    # say) from where the vehicle was (`transit_from`, map) when the site was searched
+    transit_top: float | None = None
+    transit_from: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -711,6 +721,7 @@ class Mission:
         self._redetected = False  # the newest track re-detected the target: check where
         self._final_offset: np.ndarray | None = None  # LIO minus autopilot, held through FINAL
         self._final_near = self._final_transit_up = False  # FINAL transit: over the site / climbed
+        self._transit_h = self.cfg.search_alt_m  # FINAL transit height above home, set on entry
         self._frame_shift_noticed = False
         self._site_misses = 0
         self._handover = False
@@ -981,7 +992,7 @@ class Mission:
             if not _finite(s.position, [s.score]) or np.asarray(s.position).shape != (3,):
                 self._reject("site", f"site with bad position/score {s.position}, {s.score}")
                 continue
-            sites.append(dataclasses.replace(s, position=np.asarray(s.position, dtype=float)))
+            sites.append(self._clean_transit(dataclasses.replace(s, position=np.asarray(s.position, dtype=float))))
         target, query = ev.target, ev.target_query
         if query is not None and not (np.asarray(query).shape == (3,) and _finite(query)):
             self._reject("site", f"landing_sites target query {query} is not a finite 3-vector")
@@ -991,7 +1002,7 @@ class Mission:
             self._reject("site", f"landing_sites target with bad position/score {target.position}, {target.score}")
             target, query = None, None
         if target is not None:
-            target = dataclasses.replace(target, position=np.asarray(target.position, dtype=float))
+            target = self._clean_transit(dataclasses.replace(target, position=np.asarray(target.position, dtype=float)))
         self._sites = dataclasses.replace(ev, sites=tuple(sites), target=target,
                                           target_query=None if query is None else np.asarray(query, dtype=float))
         best = self._best_site(sites)
@@ -999,6 +1010,16 @@ class Mission:
             self._best_known = best
         if self.phase == FINAL and self._site is not None and not self._final_blind and self.link_ok:
             self._recheck_site(self._sites)
+
+    def _clean_transit(self, s: Site) -> Site:
+        """A site whose corridor is not a finite top and start loses it (its transit climbs)."""
+        if s.transit_top is None and s.transit_from is None:
+            return s
+        frm = None if s.transit_from is None else np.asarray(s.transit_from, dtype=float)
+        if s.transit_top is None or frm is None or frm.shape != (3,) or not _finite(frm, [s.transit_top]):
+            self._reject("site", f"site corridor with bad top/start {s.transit_top}, {s.transit_from}")
+            return dataclasses.replace(s, transit_top=None, transit_from=None)
+        return dataclasses.replace(s, transit_top=float(s.transit_top), transit_from=frm)
 
     def _on_hazard(self, ev: Hazard) -> None:
         pos = _vec(ev.position, 3, "hazard.position")
@@ -1444,9 +1465,31 @@ class Mission:
         self._site_origin = np.asarray(site.position, dtype=float)[:2].copy()
         self._final_offset = self._lio_offset()  # the frame the site was chosen in
         self._final_near = self._final_transit_up = False
+        self._transit_h, why = self._transit_height(site)
+        if self._odom is not None and float(np.linalg.norm(np.asarray(site.position, float)[:2] - self._final_pos()[:2])
+                                             ) > self.cfg.final_transit_min_dist_m:
+            self._notice("info", f"transit to the site at {self._transit_h:.1f} m: {why}")
         self._frame_shift_noticed = False
         if not math.isfinite(site.yaw_rad):
             self._site = dataclasses.replace(site, yaw_rad=self._odom.yaw_rad if self._odom else self._yaw())
+
+    def _transit_height(self, site: Site) -> tuple[float, str]:
+        """The height above home to reach `site` at when it is far (see final_transit_*), and why."""
+        c = self.cfg
+        climb = c.final_transit_alt_m if c.final_transit_alt_m > 0 else c.search_alt_m
+        h = self._height()
+        if c.final_transit_level_clearance_m <= 0 or not math.isfinite(h) or h >= climb:
+            return climb, "the transit altitude"
+        if site.transit_top is None or site.transit_from is None or self._odom is None:
+            return climb, "the way is not mapped"
+        p = self._final_pos()
+        off = float(np.linalg.norm(p[:2] - np.asarray(site.transit_from, float)[:2]))
+        if not (off <= c.final_transit_from_tolerance_m):
+            return climb, f"the mapped corridor starts {off:.1f} m away"
+        below = float(p[2]) - float(site.transit_top)
+        if not (below >= c.final_transit_level_clearance_m):
+            return climb, f"the highest mapped point on the way is {below:.1f} m below the vehicle"
+        return h, f"level, the highest mapped point on the way {below:.1f} m below the vehicle"
 
     def _enter_hold_phase(self, kind: str = "operator", resume: str | None = None, **_) -> None:
         self._hold_kind = kind
@@ -1727,7 +1770,7 @@ class Mission:
         h = float(p[2] - self._site.position[2])
         v_xy = clip_norm(c.final_xy_gain_per_s * err, c.final_max_xy_speed_m_s)
         if not self._final_near and dist > c.final_transit_min_dist_m:
-            th = c.final_transit_alt_m if c.final_transit_alt_m > 0 else c.search_alt_m
+            th = self._transit_h
             vz = self._alt_hold_vz(th, c.max_up_speed_m_s, c.max_down_speed_m_s)
             if not self._final_transit_up and self._height() < th - c.alt_tolerance_m:
                 self._velocity(np.array([0.0, 0.0, vz]), self._site.yaw_rad)  # climb in place first

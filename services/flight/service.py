@@ -89,6 +89,20 @@ def _captured_s(stamp_ns: int, now: float, max_age_s: float = 2.0) -> float:
     return now - age_s
 
 
+def to_mission_sites(m: msg.LandingSites, now: float) -> mi.LandingSites:
+    """A landing_sites message as the mission's event; each site keeps its transit corridor (its
+    top, and where the corridors start) when mapping measured one."""
+    frm = None if m.transit_from_m is None else np.asarray(m.transit_from_m, float)
+
+    def site(s: msg.LandingSite) -> mi.Site:
+        return mi.Site(np.asarray(s.position_m, float), s.score, s.yaw_rad, s.class_id,
+                       transit_top=s.transit_top_m, transit_from=None if s.transit_top_m is None else frm)
+
+    return mi.LandingSites(now, [site(s) for s in m.sites], dict(m.rejected), m.no_site_reason, m.n_map_points,
+                           target_query=None if m.target_query_m is None else np.asarray(m.target_query_m, float),
+                           target=None if m.target is None else site(m.target), target_reason=m.target_reason)
+
+
 class FlightService(Service):
     name = "flight"
     config_class = FlightConfig
@@ -211,12 +225,7 @@ class FlightService(Service):
                             offset_map=None if m.ground_offset_map_m is None else np.asarray(m.ground_offset_map_m, float),
                             captured_s=_captured_s(m.stamp_ns, now))
         if kind == "sites":
-            def site(s: msg.LandingSite) -> mi.Site:
-                return mi.Site(np.asarray(s.position_m, float), s.score, s.yaw_rad, s.class_id)
-
-            return mi.LandingSites(now, [site(s) for s in m.sites], dict(m.rejected), m.no_site_reason, m.n_map_points,
-                                   target_query=None if m.target_query_m is None else np.asarray(m.target_query_m, float),
-                                   target=None if m.target is None else site(m.target), target_reason=m.target_reason)
+            return to_mission_sites(m, now)
         if kind == "hazard":
             return mi.Hazard(now, m.kind, np.asarray(m.position_m, float), float(m.radius_m))
         if kind == "operator":

@@ -46,6 +46,7 @@ from .hazards import HazardConfig, SiteWatch
 from .lio.pipeline import LioConfig, LioPipeline
 from .lio.registration import RegistrationConfig
 from .sites import SiteSearchConfig, SiteSearchResult, search_sites
+from .transit import CorridorConfig, corridor_tops
 
 log = logging.getLogger(__name__)
 
@@ -135,6 +136,14 @@ class SitesSettings(StrictModel):
     # hysteresis: the target's roughness, bump, slope, inlier and torque limits are this much
     # wider than a new site's (closed loop: grass sites flickered "rough" as points piled up)
     target_relax: float = Field(1.25, ge=1.0, le=2.0)
+    # each site's transit corridor from the vehicle (transit.py): this wide either side, mapped
+    # in cells this size, and with no top unless this fraction of its cells holds a point
+    corridor_half_width_m: float = Field(3.0, gt=0)
+    corridor_cell_m: float = Field(1.0, gt=0)
+    corridor_min_coverage: float = Field(0.9, gt=0, le=1.0)
+
+    def corridor(self) -> CorridorConfig:
+        return CorridorConfig(self.corridor_half_width_m, self.corridor_cell_m, self.corridor_min_coverage)
 
     @model_validator(mode="after")
     def _check_search(self) -> SitesSettings:
@@ -222,21 +231,31 @@ def min_label_depth(mask: msg.LabelMask, configured: float | None) -> float:
     return 0.0 if mask.valid_depth_m is None else float(mask.valid_depth_m[0])
 
 
-def site_message(s) -> msg.LandingSite:
+def site_message(s, transit_top_m: float | None = None) -> msg.LandingSite:
     return msg.LandingSite(position_m=np.asarray(s.position_m, float), class_id=int(s.class_index),
                            score=float(s.score), sigma_z_m=float(s.sigma_z_m), slope_rad=float(s.alpha_rad),
                            torque_nm=float(s.torque_nm), yaw_rad=float(s.yaw_rad), n_points=int(s.n_points),
-                           edge_distance_m=float(s.edge_distance_m))
+                           edge_distance_m=float(s.edge_distance_m), transit_top_m=transit_top_m)
 
 
 def sites_message(res: SiteSearchResult, stamp_ns: int, map_stamp_ns: int,
-                  target_m: np.ndarray | None = None) -> msg.LandingSites:
-    return msg.LandingSites(stamp_ns=stamp_ns, map_stamp_ns=map_stamp_ns, sites=[site_message(s) for s in res.sites],
+                  target_m: np.ndarray | None = None, points: np.ndarray | None = None,
+                  from_m: np.ndarray | None = None, corridor: CorridorConfig | None = None) -> msg.LandingSites:
+    """The search's result as a message; with the map's `points` and the vehicle's position
+    `from_m`, each site carries the top of its transit corridor from there."""
+    listed = list(res.sites) + ([] if res.target is None else [res.target])
+    tops: list[float | None] = [None] * len(listed)
+    if points is not None and from_m is not None and listed:
+        tops = [c.top_m for c in corridor_tops(points, from_m, np.array([s.position_m for s in listed], float),
+                                               corridor or CorridorConfig())]
+    return msg.LandingSites(stamp_ns=stamp_ns, map_stamp_ns=map_stamp_ns,
+                            sites=[site_message(s, t) for s, t in zip(res.sites, tops[:len(res.sites)], strict=True)],
                             rejected={k: int(v) for k, v in res.rejected.items()},
                             no_site_reason=res.no_site, n_map_points=int(res.n_points),
                             target_query_m=None if target_m is None else np.asarray(target_m, float),
-                            target=None if res.target is None else site_message(res.target),
-                            target_reason=None if target_m is None else res.target_reason)
+                            target=None if res.target is None else site_message(res.target, tops[-1]),
+                            target_reason=None if target_m is None else res.target_reason,
+                            transit_from_m=None if from_m is None or points is None else np.asarray(from_m, float))
 
 
 class MappingService(Service):
@@ -544,7 +563,8 @@ class MappingService(Service):
                     self.stats.count("site_search_of_dropped_map")
                     return
                 self.last_sites = sites_message(res, time.time_ns(), map_stamp_ns,
-                                                None if target is None else target[0])
+                                                None if target is None else target[0], points=pts,
+                                                from_m=centre, corridor=self.config.sites.corridor())
                 self.pub_sites.put(self.last_sites)
             if do_snap:
                 self.pub_map.put(self._snapshot(pts, lab, conf, map_stamp_ns))

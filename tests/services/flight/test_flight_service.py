@@ -118,3 +118,22 @@ def test_ground_station_gone_returns_home_when_configured(tmp_path, client_setti
         assert _wait_phase(states, seen, "DISARMED", 90), f"no DISARMED after RETURN; phases {seen}"
         home = _landed(tel, on_ground_state=False).position_m
         assert home[2] < 0.5 and abs(home[0]) < 3.0 and abs(home[1]) < 3.0, f"landed at {home}, not home"
+
+
+def test_landing_sites_reach_the_mission_with_their_transit_corridor():
+    import numpy as np
+
+    from services.flight.service import to_mission_sites
+    from shared_schema import decode_as
+
+    def site(x, top):
+        return m.LandingSite(position_m=np.array([x, 0.0, -1.0]), class_id=3, score=1.0, sigma_z_m=0.01,
+                             slope_rad=0.01, torque_nm=0.1, yaw_rad=0.0, n_points=100, edge_distance_m=2.0,
+                             transit_top_m=top)
+
+    sent = m.LandingSites(stamp_ns=1, map_stamp_ns=1, sites=[site(5.0, 1.5), site(9.0, None)], rejected={},
+                          no_site_reason=None, n_map_points=1000, transit_from_m=np.array([0.0, 0.0, 7.0]))
+    ev = to_mission_sites(decode_as(m.LandingSites, sent.encode()), 3.0)
+    a, b = ev.sites
+    assert a.transit_top == 1.5 and np.allclose(a.transit_from, [0.0, 0.0, 7.0])
+    assert b.transit_top is None and b.transit_from is None  # no top: the transit climbs

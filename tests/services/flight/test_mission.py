@@ -1012,6 +1012,65 @@ def test_final_far_site_is_reached_at_the_transit_altitude():
     assert np.linalg.norm(r.vehicle.pos[:2] - r.target) <= r.cfg.land_xy_tolerance_m + 0.05
 
 
+class CorridorScenario(Scenario):
+    """From SELECT on, mapping's site is `shift` (m, east) away, with a transit corridor whose top
+    is `below` m under the vehicle's LIO position (None: not mapped), starting `from_off` m off."""
+
+    def __init__(self, cfg, below, from_off=0.0, shift=12.0):
+        super().__init__(cfg)
+        self.below, self.from_off, self.shift = below, from_off, shift
+        self.periodic = [CorridorScenario._sites if f is Scenario._sites else f for f in self.periodic]
+
+    def site_lio(self) -> np.ndarray:
+        far = self.mission.phase in (M.SELECT, M.FINAL, M.LANDED, M.DISARMED)
+        return super().site_lio() + ([self.shift, 0.0, 0.0] if far else 0.0)
+
+    def _sites(self):
+        ls = super()._sites()
+        o = self.mission._odom
+        if ls is None or o is None or self.below is None:
+            return ls
+        s = dataclasses.replace(ls.sites[0], transit_top=float(o.position_map[2] - self.below),
+                                transit_from=o.position_map + [0.0, self.from_off, 0.0])
+        return dataclasses.replace(ls, sites=[s, *ls.sites[1:]])
+
+
+@pytest.mark.parametrize("below, from_off, clearance, level", [
+    (5.0, 0.0, 3.0, True),  # everything on the way 5 m under: level
+    (2.0, 0.0, 3.0, False),  # something reaches within 3 m of the vehicle (a crown's top may be out of view)
+    (None, 0.0, 3.0, False),  # the corridor is not mapped
+    (5.0, 4.0, 3.0, False),  # the corridor was measured from 4 m away
+    (5.0, 0.0, 0.0, False),  # level transits turned off
+])
+def test_final_transit_is_level_only_over_a_corridor_mapped_well_below(below, from_off, clearance, level):
+    r = CorridorScenario(M.MissionConfig(**{**FAST, "final_transit_level_clearance_m": clearance}), below, from_off)
+    r.to_phase(M.FINAL)
+    site = r.mission._site.position.copy()
+    assert np.linalg.norm(site[:2] - r.mission._final_pos()[:2]) > 10, "FINAL begins 12 m from the site"
+    h0, top = r.mission._height(), r.cfg.search_alt_m - r.cfg.alt_tolerance_m
+    hs = []
+    while np.linalg.norm(r.mission._final_pos()[:2] - site[:2]) > r.cfg.final_transit_min_dist_m:
+        r.tick()
+        hs.append(r.mission._height())
+        assert r.t < 300
+    if level:
+        assert max(hs) < h0 + 0.5 and min(hs) > h0 - 0.5, f"level at {h0:.1f} m: {min(hs):.1f}-{max(hs):.1f}"
+    else:
+        assert max(hs) >= top - 0.5, f"climbs to the transit altitude {top:.1f} m: reached {max(hs):.1f}"
+    r.run_until(lambda r: r.phase in (M.LANDED, M.DISARMED), 200, "lands after the transit")
+    assert np.linalg.norm(r.vehicle.pos[:2] - (r.target + [r.shift, 0.0])) <= r.cfg.land_xy_tolerance_m + 0.05
+
+
+def test_a_site_corridor_that_is_not_finite_is_dropped_and_counted():
+    r = Scenario()
+    r.to_phase(M.SELECT)
+    bad = M.Site(r.site_lio(), 10.0, 0.3, transit_top=float("nan"), transit_from=np.zeros(3))
+    r.send(M.LandingSites(r.t, [bad], n_map_points=5000))
+    got = r.mission._sites.sites[0]
+    assert got.transit_top is None and got.transit_from is None
+    assert r.mission._transit_height(got)[0] == r.cfg.search_alt_m
+
+
 def _in_final_low(r: Scenario, height_m: float = 4.0) -> None:
     r.to_phase(M.FINAL)
     r.run_until(lambda r: r.vehicle.pos[2] <= height_m, 60, "low in FINAL")

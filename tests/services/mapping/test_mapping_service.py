@@ -52,6 +52,15 @@ def mapping(tmp_path, client_settings):
     assert not t.is_alive()
 
 
+def _box_to_segment_m(lo, hi, a, b) -> float:
+    """Horizontal distance from an axis-aligned box's footprint to the segment a-b (sampled, 5 cm)."""
+    x, y = np.meshgrid(np.arange(lo[0], hi[0] + 0.05, 0.05), np.arange(lo[1], hi[1] + 0.05, 0.05))
+    q = np.column_stack([x.ravel(), y.ravel()])
+    d = b - a
+    t = np.clip((q - a) @ d / max(float(d @ d), 1e-12), 0.0, 1.0)
+    return float(np.min(np.linalg.norm(q - (a + t[:, None] * d), axis=1)))
+
+
 def test_descent_gives_odometry_map_and_a_site(mapping, client_settings):
     keys = Keys("mp")
     traj = synth.Trajectory(t_hover=0.5, t_end=6.5, z0=10.0, z_end=3.0, dx=4.0, dy=1.0, yaw_end=0.6)
@@ -90,6 +99,18 @@ def test_descent_gives_odometry_map_and_a_site(mapping, client_settings):
             dx = max(lo[0] - xy_world[0], 0, xy_world[0] - hi[0])
             dy = max(lo[1] - xy_world[1], 0, xy_world[1] - hi[1])
             assert np.hypot(dx, dy) > 0.5, f"site {xy_world} within 0.5 m of a box {lo}..{hi}"
+        # its transit corridor starts at the vehicle and tops out at the tallest thing beside the
+        # way (the truth's boxes within the corridor's half-width, cells included), in map heights
+        frm = np.asarray(last.transit_from_m)
+        assert np.min(np.linalg.norm(est - frm, axis=1)) < 0.3, f"corridor starts at {frm}, not on the track"
+        assert best.transit_top_m is not None, "the corridor over the mapped descent has no top"
+        a, b = frm[:2] - est[0, :2] + p0[0, :2], xy_world
+        hw = mapping.config.sites.corridor_half_width_m
+        reach = hw + mapping.config.sites.corridor_cell_m * 1.5  # a cell on the corridor's edge
+        d = [(_box_to_segment_m(lo, hi, a, b), float(hi[2])) for lo, hi in world.boxes]
+        top = best.transit_top_m - ground_z_map
+        assert top <= max([0.0] + [h for dist, h in d if dist <= reach]) + 0.3, (top, d)
+        assert top >= max([0.0] + [h for dist, h in d if dist <= hw]) - 0.3, (top, d)
         snaps = maps.drain()
         assert snaps and snaps[-1].points.shape[0] > 1000
         seen = snaps[-1].confidence > 0  # voxels the camera saw (its footprint is far smaller than the LiDAR's)
