@@ -76,6 +76,46 @@ def process_tree_rss(pid: int) -> int | None:
     return total
 
 
+def memory_bytes(pid: int) -> dict[str, int] | None:
+    """A process's memory from /proc/PID/smaps, bytes: `rss`; `private` (its own pages:
+    Private_Clean + Private_Dirty outside /dev/shm); `shm` (resident pages of /dev/shm mappings: Zenoh's
+    shared-memory pools, which every process on the host that receives from a pool maps, so
+    they count in each one's RSS but exist once). None when it is gone."""
+    try:
+        text = Path(f"/proc/{pid}/smaps").read_text()
+    except OSError:
+        return None
+    out = {"rss": 0, "private": 0, "shm": 0}
+    in_shm = False
+    for line in text.splitlines():
+        head = line.split(None, 1)[0] if line else ""
+        if head.endswith(":"):
+            key = head[:-1]
+            if key in ("Rss", "Private_Clean", "Private_Dirty"):
+                kb = int(line.split()[1]) * 1024
+                if key == "Rss":
+                    out["rss"] += kb
+                    if in_shm:
+                        out["shm"] += kb
+                elif not in_shm:  # a pool's pages touched by this process alone count as its "Private"
+                    out["private"] += kb
+        elif "-" in head:  # a mapping's header: "start-end perms offset dev inode [path]"
+            parts = line.split(None, 5)
+            in_shm = len(parts) > 5 and parts[5].startswith("/dev/shm/")
+    return out
+
+
+def process_tree_memory(pid: int) -> dict[str, int] | None:
+    """`memory_bytes` of a process and its children, summed."""
+    own = memory_bytes(pid)
+    if own is None:
+        return None
+    for child in _children(pid):
+        for k, v in (memory_bytes(child) or {}).items():
+            own[k] += v
+    return own
+
+
 def _children(pid: int) -> list[int]:
     out = []
     try:
@@ -97,9 +137,12 @@ class Sampler:
         if t < self._next:
             return
         self._next = t + self.sample_s
+        mem = {name: process_tree_memory(p.pid) for name, p in procs.items()}
         self.samples.append({
             "t": round(t, 1),
-            "rss": {name: process_tree_rss(p.pid) for name, p in procs.items()},
+            "rss": {name: None if m is None else m["rss"] for name, m in mem.items()},
+            "private": {name: None if m is None else m["private"] for name, m in mem.items()},
+            "shm": {name: None if m is None else m["shm"] for name, m in mem.items()},
             "rates": {name: dict(h.rates_hz) for name, h in health.items()},
             "drops": {name: dict(h.drops) for name, h in health.items()},
             "counters": {name: dict(h.counters) for name, h in health.items()},
@@ -151,19 +194,47 @@ def verdict(samples: list[dict[str, Any]], warmup_s: float) -> dict[str, Any]:
         g = {k: [c0.get(k), v] for k, v in c1.items() if k.endswith(("_voxels", "_capacity"))}
         if g:
             gauges[name] = g
-    mem_ok = all(m["growth"] < MEMORY_GROWTH_LIMIT for m in memory.values())
+    # The criterion, where the samples have it: private memory (RSS less shared pages: Zenoh's
+    # shared-memory pools mapped from /dev/shm, which grow when a pool adds a segment; 16 MB of
+    # the vision service's ~28 MB step in every soak was a new 16 MB pool segment mapped at
+    # ~150 s, session 12), as the median of the window's first and last `edge_s`
+    # (mapping's RSS swings 20% with the phase of its 2 Hz site search: two single samples
+    # measure that phase, not growth). RSS at the two ends is reported as before.
+    edge_s = min(60.0, (last["t"] - first["t"]) / 3)
+    head = [s for s in after if s["t"] <= first["t"] + edge_s]
+    tail = [s for s in after if s["t"] >= last["t"] - edge_s]
+    judged_on = "rss"
+    for name, m in memory.items():
+        p0 = [s["private"][name] for s in head if s.get("private", {}).get(name)]
+        p1 = [s["private"][name] for s in tail if s.get("private", {}).get(name)]
+        if p0 and p1:
+            judged_on = "private"
+            a, b = float(np.median(p0)), float(np.median(p1))
+            m.update(private_start_mb=round(a / 2**20, 1), private_end_mb=round(b / 2**20, 1),
+                     private_growth=round(b / a - 1.0, 4))
+        h0 = [s["shm"][name] for s in head if s.get("shm", {}).get(name) is not None]
+        h1 = [s["shm"][name] for s in tail if s.get("shm", {}).get(name) is not None]
+        if h0 and h1:
+            m.update(shm_start_mb=round(float(np.median(h0)) / 2**20, 1), shm_end_mb=round(float(np.median(h1)) / 2**20, 1))
+    key = "private_growth" if judged_on == "private" else "growth"
+    mem_ok = all(m.get(key, m["growth"]) < MEMORY_GROWTH_LIMIT for m in memory.values())
     return {"warmup_s": warmup_s, "window_s": round(last["t"] - first["t"], 1), "memory": memory,
-            "memory_ok": mem_ok, "map_sizes": gauges, "drops": drops, "drops_beyond_policy": bad_drops, "drops_ok": not bad_drops,
+            "memory_ok": mem_ok, "memory_judged_on": judged_on, "edge_s": round(edge_s, 1), "map_sizes": gauges, "drops": drops, "drops_beyond_policy": bad_drops, "drops_ok": not bad_drops,
             "rates": rates}
 
 
 def markdown(v: dict[str, Any]) -> str:
     lines = [f"Window: {v['window_s']} s after a {v['warmup_s']:.0f} s warm-up.", "",
-             "| process | RSS after warm-up MB | RSS at end MB | growth | second half MB/min |", "|---|---|---|---|---|"]
+             "| process | RSS after warm-up MB | RSS at end MB | growth | second half MB/min "
+             f"| private MB, median of the first / last {v.get('edge_s', 60):.0f} s | private growth | Zenoh pools mapped MB |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, m in v["memory"].items():
         slope = m.get("late_mb_per_min")
+        priv = (f"{m['private_start_mb']} / {m['private_end_mb']} | {100 * m['private_growth']:+.1f}%"
+                if "private_growth" in m else "- | -")
+        shm = f"{m['shm_start_mb']} -> {m['shm_end_mb']}" if "shm_end_mb" in m else "-"
         lines.append(f"| {name} | {m['start_mb']} | {m['end_mb']} | {100 * m['growth']:+.1f}% | "
-                     f"{'-' if slope is None else f'{slope:+.2f}'} |")
+                     f"{'-' if slope is None else f'{slope:+.2f}'} | {priv} | {shm} |")
     for name, g in v.get("map_sizes", {}).items():
         lines.append("")
         lines.append(f"{name} map sizes (after warm-up -> end): "
@@ -174,7 +245,8 @@ def markdown(v: dict[str, Any]) -> str:
             lines.append(f"| {name} | {topic} | {r['median']} | {r['min']} | {r['max']} | {r['cv']} |")
     lines += ["", f"Drops in the window: {json.dumps(v['drops'])}",
               f"Beyond the newest-frame policy: {json.dumps(v['drops_beyond_policy']) or 'none'}",
-              f"Memory {'PASS' if v['memory_ok'] else 'FAIL'} (< {100 * MEMORY_GROWTH_LIMIT:.0f}% growth), "
+              f"Memory {'PASS' if v['memory_ok'] else 'FAIL'} (< {100 * MEMORY_GROWTH_LIMIT:.0f}% growth of "
+              f"{'private memory, window medians' if v.get('memory_judged_on') == 'private' else 'RSS'}), "
               f"drops {'PASS' if v['drops_ok'] else 'FAIL'}"]
     return "\n".join(lines)
 

@@ -29,6 +29,7 @@ from shared_schema.messages import Health
 from .bus import Bus, open_session
 from .config import ServiceConfig, write_resolved
 from .liveliness import declare_alive
+from .memtrace import MemTrace
 from .sdnotify import Watchdog, notify
 from .stats import Stats
 
@@ -159,6 +160,7 @@ class Service:
         self.state = "ok"
         notify("READY=1")
         log.info("%s up (vehicle %s)", self.name, self.config.vehicle_id)
+        self._memtrace = MemTrace.from_env(self.name)
         try:
             while not self.stop_event.is_set():
                 try:
@@ -183,4 +185,7 @@ class Service:
             except Exception as e:
                 log.warning("health publish failed: %s", e)
             self._next_health = now + self.config.health_period_s
+            mt = getattr(self, "_memtrace", None)
+            if mt is not None:
+                mt.tick(now)
         watchdog.kick()

@@ -72,3 +72,57 @@ def test_verdict_reports_the_late_slope_and_the_map_sizes():
 
     text = markdown(v)
     assert "+0.00" in text and "+2.00" in text and "semantic_capacity 2048 -> 4096" in text
+
+
+def test_private_and_shared_memory_of_a_process():
+    # a child that holds 40 MB of its own and maps 24 MB of a /dev/shm file: the shared pages
+    # count in its RSS and in `shm`, not in `private`
+    from tools.soak import memory_bytes, process_tree_memory
+
+    code = ("import mmap, os, time\n"
+            "own = bytearray(40 * 2**20)\n"
+            "fd = os.open('/dev/shm/lars-soak-test-%d' % os.getpid(), os.O_RDWR | os.O_CREAT)\n"
+            "os.ftruncate(fd, 24 * 2**20)\n"
+            "m = mmap.mmap(fd, 24 * 2**20)\n"
+            "m[:] = b'x' * (24 * 2**20)\n"
+            "print('ready', flush=True)\n"
+            "time.sleep(30)\n")
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "ready"
+        m = memory_bytes(child.pid)
+        mb = 2**20
+        assert 24 * mb <= m["shm"] <= 25 * mb, m
+        assert m["private"] >= 40 * mb and m["private"] < m["rss"] - 23 * mb, m
+        assert process_tree_memory(child.pid)["shm"] == m["shm"]  # no children: itself
+    finally:
+        child.kill()
+        child.wait()
+        os.unlink(f"/dev/shm/lars-soak-test-{child.pid}")
+    assert memory_bytes(child.pid) is None
+
+
+def test_the_verdict_judges_private_memory_by_window_medians():
+    # RSS swings with a search's phase and steps when a shared pool is mapped; private memory is
+    # flat: the verdict passes on private memory and still reports the RSS ends
+    mb = 2**20
+    samples = []
+    for t in range(0, 601, 5):
+        swing = 60 * mb if (t // 5) % 3 == 0 else 0
+        shm = (32 if t < 300 else 64) * mb
+        s = _s(t, {"mapping": 300 * mb + swing + shm})
+        s["private"] = {"mapping": 300 * mb + swing}
+        s["shm"] = {"mapping": shm}
+        samples.append(s)
+    v = verdict(samples, warmup_s=120)
+    m = v["memory"]["mapping"]
+    assert v["memory_judged_on"] == "private" and v["memory_ok"], m
+    assert m["private_growth"] == pytest.approx(0.0, abs=1e-9) and m["shm_start_mb"] == 32 and m["shm_end_mb"] == 64
+    assert m["growth"] > 0.05, "the RSS ends are still reported"
+    for s in samples:  # a real leak of private memory fails
+        s["private"]["mapping"] += int(s["t"] * 0.1 * mb)
+    v = verdict(samples, warmup_s=120)
+    assert not v["memory_ok"] and v["memory"]["mapping"]["private_growth"] > 0.05
+    from tools.soak import markdown
+
+    assert "private memory, window medians" in markdown(v)

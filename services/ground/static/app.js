@@ -122,7 +122,8 @@ function renderSites(s) {
     tr.append(el("td", `${i}${chosen ? " ★" : ""}`), el("td", site.position_m.map((v) => fmt(v, 1)).join(", ")),
               el("td", fmt(site.score, 2)), el("td", cls ? cls.name : site.class_id),
               el("td", fmt(site.sigma_z_m, 3)), el("td", fmt(site.slope_rad * 180 / Math.PI, 1)),
-              el("td", fmt(site.edge_distance_m, 1)));
+              el("td", fmt(site.edge_distance_m, 1)),
+              el("td", site.transit_top_m == null ? "unmapped" : fmt(site.transit_top_m - site.position_m[2], 1)));
     tb.appendChild(tr);
   }
 }

@@ -88,9 +88,9 @@ def build_messages() -> dict:
     preview, _ = make_preview()
     sites = [
         LandingSite(position_m=TARGET.copy(), class_id=1, score=0.91, sigma_z_m=0.01, slope_rad=0.02,
-                    torque_nm=0.1, yaw_rad=0.0, n_points=300, edge_distance_m=1.5),
+                    torque_nm=0.1, yaw_rad=0.0, n_points=300, edge_distance_m=1.5, transit_top_m=2.3),
         LandingSite(position_m=np.array([0.0, 5.0, 0.0]), class_id=3, score=0.55, sigma_z_m=0.03,
-                    slope_rad=0.05, torque_nm=0.3, yaw_rad=0.2, n_points=200, edge_distance_m=0.9),
+                    slope_rad=0.05, torque_nm=0.3, yaw_rad=0.2, n_points=200, edge_distance_m=0.9),  # way unmapped
     ]
     rect = RotatedRect(cx=160.0, cy=120.0, w=120.0, h=100.0, angle_deg=15.0)
     return {

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from ground_fake import PHASE, SERVICES, decode_commands, wait_for
+from ground_fake import PHASE, SERVICES, TARGET, decode_commands, wait_for
 
 REPO = Path(__file__).resolve().parents[3]
 CHROMIUM = os.environ.get("LARS_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
@@ -81,6 +81,8 @@ def test_operator_dashboard_shows_everything_and_abort_reaches_the_bus(vehicle, 
                       ("target", "255,60,172")):
         assert px["colours"].get(rgb, 0) > 20, f"no {name} ({rgb}) pixels on the map"
     assert "★" in page.inner_text("#sites"), "the site at target_m must be marked chosen"
+    rows = page.eval_on_selector_all("#sites tbody tr", "rs => rs.map(r => r.lastElementChild.textContent)")
+    assert rows == [f"{2.3 - TARGET[2]:.1f}", "unmapped"], f"the way column (top above the site): {rows}"
 
     # the preview JPEG loaded and the track's rotated rect is drawn over it
     page.wait_for_function("document.getElementById('preview').naturalWidth === 320", timeout=10_000)
