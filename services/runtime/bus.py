@@ -46,6 +46,7 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         cfg.insert_json5("scouting/gossip/enabled", "false" if settings.mode == "client" else "true")
         cfg.insert_json5("transport/link/tx/lease", str(settings.lease_ms))
         cfg.insert_json5("transport/link/tx/keep_alive", str(settings.keep_alive))
+        cfg.insert_json5("transport/shared_memory/enabled", json.dumps(settings.shared_memory))
         if settings.mode == "client":
             # a client fails fast when its router is not there yet; we retry ourselves
             cfg.insert_json5("connect/timeout_ms", "2000")

@@ -39,6 +39,12 @@ class ZenohSettings(StrictModel):
     # lease_ms / keep_alive); a killed process closes its socket and is noticed at once.
     lease_ms: int = Field(1000, ge=100, le=60_000)
     keep_alive: int = Field(4, ge=1, le=20)
+    # Zenoh 1.x's shared-memory transport (on by default in Zenoh: every message over 3 KB goes
+    # through a 16 MB pool per publishing process, mapped by the receivers on the host). Off here:
+    # our decoders keep arrays on the received buffers, pools grew by 16 MB segments mid-run (a
+    # +28 MB vision and +17 MB mapping step in every soak, gone without it; session 12), and
+    # across the two onboard hosts it does nothing
+    shared_memory: bool = False
 
 
 class ServiceConfig(StrictModel):

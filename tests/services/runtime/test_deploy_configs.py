@@ -14,14 +14,24 @@ from shared_schema.keys import FLIGHT_STATE
 from shared_schema.messages import FlightState
 
 DEPLOY = Path(__file__).resolve().parents[3] / "deploy" / "zenoh"
-FILES = sorted(DEPLOY.glob("*.json5"))
+FILES = sorted(DEPLOY.glob("*.json5")) + sorted((DEPLOY / "secure").glob("*.json5"))
 
 
-@pytest.mark.parametrize("path", FILES, ids=[p.name for p in FILES])
+@pytest.mark.parametrize("path", FILES, ids=[str(p.relative_to(DEPLOY)) for p in FILES])
 def test_config_parses_with_multicast_off(path):
     cfg = zenoh.Config.from_file(str(path))
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
     assert json.loads(cfg.get_json("transport/link/tx/lease")) <= 3000
+    # Zenoh's own default is on; ours is off (services/runtime/config.py ZenohSettings.shared_memory)
+    assert json.loads(cfg.get_json("transport/shared_memory/enabled")) is False
+
+
+def test_inline_settings_turn_zenoh_shared_memory_off_unless_asked():
+    from services.runtime.bus import zenoh_config
+
+    assert json.loads(zenoh.Config().get_json("transport/shared_memory/enabled")) is True, "Zenoh's default changed"
+    assert json.loads(zenoh_config(ZenohSettings()).get_json("transport/shared_memory/enabled")) is False
+    assert json.loads(zenoh_config(ZenohSettings(shared_memory=True)).get_json("transport/shared_memory/enabled")) is True
 
 
 def test_router_file_with_loopback_port(tmp_path):
