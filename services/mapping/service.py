@@ -245,6 +245,8 @@ def sites_message(res: SiteSearchResult, stamp_ns: int, map_stamp_ns: int,
     `from_m`, each site carries the top of its transit corridor from there."""
     listed = list(res.sites) + ([] if res.target is None else [res.target])
     tops: list[float | None] = [None] * len(listed)
+    if from_m is not None and not np.all(np.isfinite(np.asarray(from_m, float))):
+        from_m = None  # no pose to measure from: no corridors, the sites as they are
     if points is not None and from_m is not None and listed:
         tops = [c.top_m for c in corridor_tops(points, from_m, np.array([s.position_m for s in listed], float),
                                                corridor or CorridorConfig())]

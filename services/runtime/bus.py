@@ -73,12 +73,21 @@ def open_session(settings: ZenohSettings, retry_s: float = 10.0) -> zenoh.Sessio
             time.sleep(0.2)
 
 
+PRIORITIES = {"real_time": zenoh.Priority.REAL_TIME, "data_high": zenoh.Priority.DATA_HIGH,
+              "data": zenoh.Priority.DATA, "data_low": zenoh.Priority.DATA_LOW,
+              "background": zenoh.Priority.BACKGROUND}
+
+
 class Publisher(Generic[M]):
     """Typed publisher: checks the message type, encodes with the schema, counts."""
 
-    def __init__(self, session: zenoh.Session, key: str, topic: Topic, stats: Stats, express: bool = False) -> None:
+    def __init__(self, session: zenoh.Session, key: str, topic: Topic, stats: Stats, express: bool = False,
+                 priority: str | None = None) -> None:
         self.key, self.topic, self._stats = key, topic, stats
-        self._pub = session.declare_publisher(key, express=express)
+        if priority is None:
+            self._pub = session.declare_publisher(key, express=express)
+        else:
+            self._pub = session.declare_publisher(key, express=express, priority=PRIORITIES[priority])
 
     def put(self, msg: M) -> int:
         if not isinstance(msg, self.topic.msg):
@@ -107,8 +116,10 @@ class Bus:
         self.stats = stats or Stats()
         self._subs: list[Any] = []
 
-    def publisher(self, topic: Topic, express: bool = False) -> Publisher:
-        return Publisher(self.session, self.keys.topic(topic), topic, self.stats, express=express)
+    def publisher(self, topic: Topic, express: bool = False, priority: str | None = None) -> Publisher:
+        """priority: one of PRIORITIES (Zenoh keeps one queue per priority on every link, so a
+        small high-priority stream is not queued behind a bulk one); None: Zenoh's default (data)."""
+        return Publisher(self.session, self.keys.topic(topic), topic, self.stats, express=express, priority=priority)
 
     def subscribe(self, topic: Topic, sink: Callable[[Any], None], key: str | None = None,
                   with_key: bool = False) -> Any:

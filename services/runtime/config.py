@@ -41,9 +41,9 @@ class ZenohSettings(StrictModel):
     keep_alive: int = Field(4, ge=1, le=20)
     # Zenoh 1.x's shared-memory transport (on by default in Zenoh: every message over 3 KB goes
     # through a 16 MB pool per publishing process, mapped by the receivers on the host). Off here:
-    # our decoders keep arrays on the received buffers, pools grew by 16 MB segments mid-run (a
-    # +28 MB vision and +17 MB mapping step in every soak, gone without it; session 12), and
-    # across the two onboard hosts it does nothing
+    # our decoders keep arrays on the received buffers, and pools grew by 16 MB segments mid-run
+    # (the vision service's ~28 MB step in every soak; mapping +17 MB; a soak without it stayed
+    # flat, BENCHMARKS session 12). Across the two onboard hosts it does nothing
     shared_memory: bool = False
 
 

@@ -61,3 +61,24 @@ def test_several_sites_and_bad_points():
 def test_an_empty_map_has_no_top():
     (c,) = corridor_tops(np.zeros((0, 3)), START, np.array([[20.0, 0.0, 0.0]]))
     assert c.top_m is None and c.coverage == 0.0
+
+
+def test_sites_carry_their_corridor_and_a_bad_pose_leaves_them_without_one():
+    from services.mapping.service import sites_message
+    from services.mapping.sites import search_sites
+    from shared_schema.classes import PAVED
+
+    rng = np.random.default_rng(3)
+    n = 16 * 16 * 60
+    pts = np.c_[rng.uniform(-8, 8, n), rng.uniform(-8, 8, n), rng.normal(0, 0.01, n)]
+    res = search_sites(pts, np.full(n, PAVED))
+    assert res.sites, res.rejected
+    ok = sites_message(res, 1, 1, points=pts, from_m=np.array([0.0, 0.0, 8.0]))
+    assert ok.transit_from_m is not None
+    # a site whose corridor stays on the pad has the ground for its top; near the pad's edge the
+    # corridor runs off the map and has none
+    inner = [s for s in ok.sites if np.max(np.abs(s.position_m[:2])) < 8 - 3 - 1.5]
+    assert inner and all(s.transit_top_m is not None and abs(s.transit_top_m) < 0.1 for s in inner)
+    bad = sites_message(res, 1, 1, points=pts, from_m=np.array([np.nan, 0.0, 8.0]))  # no pose: sites kept
+    assert len(bad.sites) == len(ok.sites) and bad.transit_from_m is None
+    assert all(s.transit_top_m is None for s in bad.sites)

@@ -86,3 +86,24 @@ def test_latest_keeps_newest_and_counts_drops():
     for i in range(5):
         f.put(i)
     assert f.drain() == [2, 3, 4] and f.dropped == 2
+
+
+def test_a_publisher_priority_reaches_the_subscriber(client_settings):
+    import zenoh
+
+    from shared_schema.keys import IMU
+
+    keys = Keys("pr")
+    got = Fifo(10)
+    with open_session(client_settings) as s:
+        bus = Bus(s, keys)
+        sub = s.declare_subscriber(keys.topic(IMU), lambda smp: got.put(smp.priority))
+        pub_hi, pub_def = bus.publisher(IMU, priority="data_high"), bus.publisher(IMU)
+        time.sleep(0.5)
+        msg = m.ImuBatch(frame_id="imu", stamp_ns=np.array([1], np.int64), gyro_radps=np.zeros((1, 3)),
+                         accel_mps2=np.zeros((1, 3)))
+        pub_hi.put(msg)
+        pub_def.put(msg)
+        seen = [got.take(2.0), got.take(2.0)]
+        sub.undeclare()
+    assert seen == [zenoh.Priority.DATA_HIGH, zenoh.Priority.DATA], seen
