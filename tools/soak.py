@@ -54,28 +54,6 @@ def soak_battery_mah(total_s: float) -> float:
     return 5000.0 * max(1.0, 2.0 * total_s / 620.0)
 
 
-def rss_bytes(pid: int) -> int | None:
-    """Resident set size of a process (VmRSS), None when it is gone."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        return None
-    return None
-
-
-def process_tree_rss(pid: int) -> int | None:
-    """RSS of a process and its children (the simulator's render processes), bytes."""
-    own = rss_bytes(pid)
-    if own is None:
-        return None
-    total = own
-    for child in _children(pid):
-        total += rss_bytes(child) or 0
-    return total
-
-
 def memory_bytes(pid: int) -> dict[str, int] | None:
     """A process's memory from /proc/PID/smaps, bytes: `rss`; `private` (its own pages:
     Private_Clean + Private_Dirty outside /dev/shm); `shm` (resident pages of /dev/shm mappings: Zenoh's

@@ -84,10 +84,7 @@ class Publisher(Generic[M]):
     def __init__(self, session: zenoh.Session, key: str, topic: Topic, stats: Stats, express: bool = False,
                  priority: str | None = None) -> None:
         self.key, self.topic, self._stats = key, topic, stats
-        if priority is None:
-            self._pub = session.declare_publisher(key, express=express)
-        else:
-            self._pub = session.declare_publisher(key, express=express, priority=PRIORITIES[priority])
+        self._pub = session.declare_publisher(key, express=express, priority=PRIORITIES[priority or "data"])
 
     def put(self, msg: M) -> int:
         if not isinstance(msg, self.topic.msg):

@@ -70,25 +70,3 @@ class MemTrace:
             log.info("  %+9.1f kB in %6d blocks (%+d): %s", d.size_diff / 1e3, d.count, d.count_diff, where)
         return diffs
 
-
-_TRIM = None
-
-
-def trim_heap() -> bool:
-    """Hand the C heap's free pages back to the OS (glibc `malloc_trim(0)`); False where the C
-    library has no such call. numpy's large temporaries are freed into malloc's arenas, which keep
-    the pages: a process whose work comes in bursts (a site search over the whole map) then holds
-    its largest burst's worth of RSS, and its RSS swings with the burst sizes."""
-    global _TRIM
-    if _TRIM is None:
-        try:
-            import ctypes
-
-            _TRIM = ctypes.CDLL("libc.so.6").malloc_trim
-            _TRIM.argtypes, _TRIM.restype = [ctypes.c_size_t], ctypes.c_int
-        except (OSError, AttributeError):
-            _TRIM = False
-    if _TRIM is False:
-        return False
-    _TRIM(0)
-    return True

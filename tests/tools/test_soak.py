@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from tools.soak import POLICY_DROPS, process_tree_rss, rss_bytes, verdict
+from tools.soak import POLICY_DROPS, memory_bytes, process_tree_memory, verdict
 
 
 def _s(t, rss, drops=None, rate=10.0):
@@ -39,19 +39,27 @@ def test_verdict_measures_growth_after_warm_up_and_flags_drops_beyond_the_policy
 
 
 def test_memory_of_a_process_and_its_children():
-    assert rss_bytes(os.getpid()) > 10 * 2**20
+    def rss(pid):
+        m = memory_bytes(pid)
+        return None if m is None else m["rss"]
+
+    def tree_rss(pid):
+        m = process_tree_memory(pid)
+        return None if m is None else m["rss"]
+
+    assert rss(os.getpid()) > 10 * 2**20
     child = subprocess.Popen([sys.executable, "-c", "import time; b = bytearray(80 * 2**20); time.sleep(30)"])
     try:
         import time
 
         deadline = time.monotonic() + 20
-        while (rss_bytes(child.pid) or 0) < 80 * 2**20 and time.monotonic() < deadline:
+        while (rss(child.pid) or 0) < 80 * 2**20 and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert process_tree_rss(os.getpid()) >= rss_bytes(os.getpid()) + 80 * 2**20
+        assert tree_rss(os.getpid()) >= rss(os.getpid()) + 80 * 2**20
     finally:
         child.kill()
         child.wait()
-    assert rss_bytes(child.pid) is None and process_tree_rss(child.pid) is None
+    assert rss(child.pid) is None and tree_rss(child.pid) is None
 
 
 def test_verdict_reports_the_late_slope_and_the_map_sizes():
@@ -77,8 +85,6 @@ def test_verdict_reports_the_late_slope_and_the_map_sizes():
 def test_private_and_shared_memory_of_a_process():
     # a child that holds 40 MB of its own and maps 24 MB of a /dev/shm file: the shared pages
     # count in its RSS and in `shm`, not in `private`
-    from tools.soak import memory_bytes, process_tree_memory
-
     code = ("import mmap, os, time\n"
             "own = bytearray(40 * 2**20)\n"
             "fd = os.open('/dev/shm/lars-soak-test-%d' % os.getpid(), os.O_RDWR | os.O_CREAT)\n"
