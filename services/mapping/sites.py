@@ -36,6 +36,11 @@ stopping at the first class that yields a valid site:
      worlds, candidates on roofs and cars saw the drop in 7-8 sectors, ground candidates beside
      the sloped ramp's 2.6 m trench in 1-2. A roof wider than ~2 x drop_radius_m (less the
      shadow of its walls) shows no ground round its middle and is not recognised;
+   - rough_area: more than `rough_area_max_fraction` of the discs centred on a
+     `candidate_spacing_m` lattice within `rough_area_radius_m` of the site (those with points
+     enough to be tested) fail the roughness test. One disc over rubble can look smooth by
+     chance where the map is sparse (with hundreds of candidates on a rough patch, the
+     smoothest-looking one is picked), and the vehicle touches down a few decimetres off;
 4. score = 1 / (max(sigma_z, floor) * max(alpha, floor) * max(T, floor)) (eq. 5), and the
    top k spatially distinct sites are returned.
 
@@ -63,7 +68,7 @@ from shared_schema.classes import CLASS_NAMES, LANDABLE, LANDING_PRIORITY, NUM_C
 log = logging.getLogger(__name__)
 
 REASONS: tuple[str, ...] = ("too_few_points", "rough", "no_plane", "slope", "unstable", "obstacle", "near_edge",
-                            "elevated")
+                            "elevated", "rough_area")
 PASSED = -1  # reason code of a candidate that passed every test
 
 # no_site reasons
@@ -89,9 +94,14 @@ class SiteSearchConfig:
     neighbour_cell_m: float | None = None  # fine cell; None: radius * sqrt(pi / max_neighbours)
     min_density_per_m2: float = 20.0  # raw class points per m^2 in the disc
     min_cells: int = 8  # and at least this many fine cells with points
-    max_sigma_z_m: float = 0.05
-    bump_height_m: float = 0.10
+    max_sigma_z_m: float = 0.03
+    bump_height_m: float = 0.05
     bump_min_points: int = 3
+    # rough ground round the site: probe discs on a candidate_spacing_m lattice within this
+    # radius are roughness-tested as candidates are; more than this share of the observed
+    # ones rough rejects the site (radius 0 turns it off)
+    rough_area_radius_m: float = 2.0
+    rough_area_max_fraction: float = 0.15
     ransac_iterations: int = 32
     ransac_inlier_m: float = 0.05
     ransac_eval_points: int = 64  # hypotheses are scored on this many random disc cells
@@ -139,7 +149,7 @@ class SiteSearchConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"SiteSearchConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("margin_m", "min_density_per_m2", "obstacle_clearance_m", "unobserved_gap_m"):
+        for name in ("margin_m", "min_density_per_m2", "obstacle_clearance_m", "unobserved_gap_m", "rough_area_radius_m"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"SiteSearchConfig.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("max_neighbours", "ransac_iterations", "ransac_eval_points", "top_k", "min_cells", "bump_min_points",
@@ -150,6 +160,8 @@ class SiteSearchConfig:
             raise ValueError(f"SiteSearchConfig.min_drop_sectors is of 8 sectors, got {self.min_drop_sectors}")
         if not 0 < self.min_inlier_ratio <= 1:
             raise ValueError(f"SiteSearchConfig.min_inlier_ratio must be in (0, 1], got {self.min_inlier_ratio}")
+        if not 0 <= self.rough_area_max_fraction < 1:
+            raise ValueError(f"SiteSearchConfig.rough_area_max_fraction must be in [0, 1), got {self.rough_area_max_fraction}")
         if not 0 < self.edge_min_class_fraction <= 1:
             raise ValueError("SiteSearchConfig.edge_min_class_fraction must be in (0, 1]")
         for name in ("sigma_floor_m", "alpha_floor_rad", "torque_floor_nm"):
@@ -254,6 +266,7 @@ class CandidateEvaluation:
     density_per_m2: np.ndarray  # (C,) float64
     sigma_z_m: np.ndarray  # (C,) float32 (NaN where not reached)
     max_residual_m: np.ndarray  # (C,) float32 largest |distance| of a disc cell centroid from the LS plane
+    rough_area_fraction: np.ndarray  # (C,) float32 share of the rough probe discs round it (NaN: not reached)
     inlier_ratio: np.ndarray  # (C,) float32
     alpha_rad: np.ndarray  # (C,) float32
     torque_nm: np.ndarray  # (C,) float32
@@ -574,6 +587,7 @@ def _empty_eval(centres: np.ndarray) -> CandidateEvaluation:
         density_per_m2=np.zeros(C),
         sigma_z_m=nanf.copy(),
         max_residual_m=nanf.copy(),
+        rough_area_fraction=nanf.copy(),
         inlier_ratio=nanf.copy(),
         alpha_rad=nanf.copy(),
         torque_nm=nanf.copy(),
@@ -584,6 +598,105 @@ def _empty_eval(centres: np.ndarray) -> CandidateEvaluation:
         drop_sectors=np.zeros(C, dtype=np.int8),
         score=np.zeros(C),
     )
+
+
+@dataclass
+class _Discs:
+    """Candidate discs gathered from the fine grid (see `_discs`)."""
+
+    P: np.ndarray  # (C, S, 3) float32 cell centroids relative to (centre xy, mean z); 0 where not valid
+    valid: np.ndarray  # (C, S) bool
+    n_cells: np.ndarray  # (C,) valid cells
+    n_raw: np.ndarray  # (C,) int64 class points in the disc
+    zref: np.ndarray  # (C,) float64 mean height of the valid cells
+    flat: np.ndarray  # (C, S) flat fine-cell index
+
+    def testable(self, cfg: SiteSearchConfig) -> np.ndarray:
+        density = self.n_raw / (math.pi * cfg.candidate_radius_m ** 2)
+        return (density >= cfg.min_density_per_m2) & (self.n_cells >= max(cfg.min_cells, 3))
+
+
+def _discs(fine: _Grid, cnt: np.ndarray, cent: np.ndarray, centres: np.ndarray, cfg: SiteSearchConfig) -> _Discs:
+    """The fine cells (with points) whose centroids lie within the candidate radius of each
+    centre, compacted to the fullest disc, in a fixed random order (so that any prefix of the
+    valid rows is a random spatial subset of the disc)."""
+    r = cfg.candidate_radius_m
+    stencil = _stencil(r, fine.cell_m)
+    stencil = stencil[np.random.default_rng(12345).permutation(stencil.shape[0])]
+    ci, cj = fine.index(centres)
+    nb_cnt, inside = _gather(fine, cnt, ci, cj, stencil)
+    flat = np.where(inside, (ci[:, None] + stencil[None, :, 0]) * fine.shape[1] + (cj[:, None] + stencil[None, :, 1]), 0)
+    dxy = cent[flat, :2] - centres[:, None, :]
+    valid = inside & (nb_cnt > 0) & ((dxy[:, :, 0] ** 2 + dxy[:, :, 1] ** 2) <= r * r)
+    n_cells = valid.sum(axis=1)
+    n_raw = np.where(valid, nb_cnt, 0).sum(axis=1).astype(np.int64)
+    smax = max(int(n_cells.max()) if n_cells.size else 0, 1)
+    order = np.argsort(~valid, axis=1, kind="stable")[:, :smax]
+    flat = np.take_along_axis(flat, order, axis=1)
+    valid = np.take_along_axis(valid, order, axis=1)
+    P64 = cent[flat]
+    P64[:, :, :2] -= centres[:, None, :]
+    zref = np.where(valid, P64[:, :, 2], 0.0).sum(axis=1) / np.maximum(n_cells, 1)
+    P64[:, :, 2] -= zref[:, None]
+    P = np.where(valid[..., None], P64, 0.0).astype(np.float32)
+    return _Discs(P, valid, n_cells, n_raw, zref, flat)
+
+
+def _roughness(P: np.ndarray, valid: np.ndarray, cfg: SiteSearchConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step 3a on (C, S, 3) discs: (sigma_z (C,), largest |residual| (C,), rough (C,) bool)."""
+    mean, normal, lam = _batched_plane(P, valid)
+    sigma = np.sqrt(lam).astype(np.float32)
+    absr = np.where(valid, np.abs(_plane_distance(P, mean, normal)), 0.0)
+    bumps = np.count_nonzero(absr > cfg.bump_height_m, axis=1)
+    max_res = absr.max(axis=1) if absr.shape[1] else np.zeros(P.shape[0])
+    return sigma, max_res.astype(np.float32), (sigma > cfg.max_sigma_z_m) | (bumps >= cfg.bump_min_points)
+
+
+def _probe_lattice(centres: np.ndarray, cfg: SiteSearchConfig) -> np.ndarray:
+    """(K,2) probe centres: the nodes of the candidate_spacing_m lattice (anchored at the map
+    origin) within rough_area_radius_m of any centre."""
+    if centres.shape[0] == 0:
+        return np.zeros((0, 2))
+    s = cfg.candidate_spacing_m
+    st = _stencil_round(cfg.rough_area_radius_m / s)
+    node = np.round(centres / s).astype(np.int64)
+    keys = (node[:, None, :] + st[None, :, :]).reshape(-1, 2)
+    return np.unique(keys, axis=0).astype(np.float64) * s
+
+
+def _stencil_round(radius_cells: float) -> np.ndarray:
+    n = int(math.floor(radius_cells))
+    di, dj = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1), indexing="ij")
+    keep = np.hypot(di, dj) <= radius_cells + 1e-9
+    return np.stack([di[keep], dj[keep]], axis=1)
+
+
+def _rough_fraction(fine: _Grid, cnt: np.ndarray, cent: np.ndarray, probes: np.ndarray, centres: np.ndarray,
+                    cfg: SiteSearchConfig, chunk: int = 4096) -> np.ndarray:
+    """Share of the testable probe discs within rough_area_radius_m of each centre (the
+    lattice nodes round the centre's nearest node) that fail the roughness test; 0 where none
+    is testable."""
+    s = cfg.candidate_spacing_m
+    nodes = np.round(probes / s).astype(np.int64)
+    lo = nodes.min(axis=0)
+    shape = nodes.max(axis=0) - lo + 1
+    state = np.zeros(int(shape[0]) * int(shape[1]), dtype=np.int8)  # 0 untested, 1 smooth, 2 rough
+    for k in range(0, probes.shape[0], chunk):
+        d = _discs(fine, cnt, cent, probes[k:k + chunk], cfg)
+        ok = d.testable(cfg)
+        st = np.zeros(ok.shape[0], dtype=np.int8)
+        if ok.any():
+            _, _, rough = _roughness(d.P[ok], d.valid[ok], cfg)
+            st[ok] = np.where(rough, 2, 1)
+        n = nodes[k:k + chunk] - lo
+        state[n[:, 0] * shape[1] + n[:, 1]] = st
+    st = _stencil_round(cfg.rough_area_radius_m / s)
+    c = np.round(centres / s).astype(np.int64) - lo
+    gi, gj = c[:, 0:1] + st[None, :, 0], c[:, 1:2] + st[None, :, 1]
+    inside = (gi >= 0) & (gi < shape[0]) & (gj >= 0) & (gj < shape[1])
+    v = np.where(inside, state[np.where(inside, gi * shape[1] + gj, 0)], 0)
+    tested = np.count_nonzero(v > 0, axis=1)
+    return (np.count_nonzero(v == 2, axis=1) / np.maximum(tested, 1)).astype(np.float32)
 
 
 def _evaluate_class(
@@ -615,13 +728,13 @@ def _evaluate_class(
         return ev  # every candidate: too_few_points (reason 0)
 
     _tick("setup")
-    # Step 1: fine grid of class points: one centroid per cell.
+    # Step 1: fine grid of class points: one centroid per cell (reaching the rough-area probes).
     (clo, chi), (plo, phi) = _lo_hi(cls[:, :2]), _lo_hi(centres)
     fine = _Grid.around(
         np.minimum(clo, plo),
         np.maximum(chi, phi),
         cfg.fine_cell_m,
-        r + 2 * cfg.fine_cell_m,
+        r + 2 * cfg.fine_cell_m + cfg.rough_area_radius_m,
         cfg.max_grid_cells,
     )
     nfine = fine.shape[0] * fine.shape[1]
@@ -631,31 +744,12 @@ def _evaluate_class(
     cent = sums / np.maximum(cnt, 1)[:, None]
 
     _tick("fine_grid")
-    # Step 2: dense neighbourhoods (C, S) through the stencil (in a fixed random order,
-    # so that any prefix of the valid rows is a random spatial subset of the disc).
-    stencil = _stencil(r, fine.cell_m)
-    stencil = stencil[np.random.default_rng(12345).permutation(stencil.shape[0])]
-    ci, cj = fine.index(centres)
-    nb_cnt, inside = _gather(fine, cnt, ci, cj, stencil)
-    flat = np.where(inside, (ci[:, None] + stencil[None, :, 0]) * fine.shape[1] + (cj[:, None] + stencil[None, :, 1]), 0)
-    dxy = cent[flat, :2] - centres[:, None, :]
-    valid = inside & (nb_cnt > 0) & ((dxy[:, :, 0] ** 2 + dxy[:, :, 1] ** 2) <= r * r)
-    n_cells = valid.sum(axis=1)
-    n_raw = np.where(valid, nb_cnt, 0).sum(axis=1)
-    # Compact: valid rows first, truncated to the fullest disc.
-    smax = max(int(n_cells.max()), 1)
-    order = np.argsort(~valid, axis=1, kind="stable")[:, :smax]
-    flat = np.take_along_axis(flat, order, axis=1)
-    valid = np.take_along_axis(valid, order, axis=1)
-    P64 = cent[flat]
-    P64[:, :, :2] -= centres[:, None, :]
-    ev.n_points = n_raw.astype(np.int64)
-    ev.density_per_m2 = n_raw / (math.pi * r * r)
-    zref = np.where(valid, P64[:, :, 2], 0.0).sum(axis=1) / np.maximum(n_cells, 1)
-    P64[:, :, 2] -= zref[:, None]
-    P = np.where(valid[..., None], P64, 0.0).astype(np.float32)
-
-    alive = np.flatnonzero((ev.density_per_m2 >= cfg.min_density_per_m2) & (n_cells >= max(cfg.min_cells, 3)))
+    # Step 2: dense neighbourhoods (C, S) through the stencil.
+    disc = _discs(fine, cnt, cent, centres, cfg)
+    P, valid, n_cells, zref = disc.P, disc.valid, disc.n_cells, disc.zref
+    ev.n_points = disc.n_raw
+    ev.density_per_m2 = disc.n_raw / (math.pi * r * r)
+    alive = np.flatnonzero(disc.testable(cfg))
     # (reason stays 0 = too_few_points for the others)
 
     def reject(idx: np.ndarray, failed: np.ndarray, reason: str) -> np.ndarray:
@@ -665,18 +759,12 @@ def _evaluate_class(
     _tick("gather")
     # Step 3a: roughness about the least-squares plane.
     Pa, Va = P[alive], valid[alive]
-    mean, normal, lam = _batched_plane(Pa, Va)
-    sigma = np.sqrt(lam).astype(np.float32)
-    resid = _plane_distance(Pa, mean, normal)
-    absr = np.where(Va, np.abs(resid), 0.0)
-    bumps = np.count_nonzero(absr > cfg.bump_height_m, axis=1)
+    sigma, max_res, rough = _roughness(Pa, Va, cfg)
     ev.sigma_z_m[alive] = sigma
-    ev.max_residual_m[alive] = absr.max(axis=1) if absr.shape[1] else 0.0
-    rough = (sigma > cfg.max_sigma_z_m) | (bumps >= cfg.bump_min_points)
+    ev.max_residual_m[alive] = max_res
     keep = ~rough
     alive = reject(alive, rough, "rough")
     Pa, Va = Pa[keep], Va[keep]
-
     _tick("rough")
     # Step 3b: batched RANSAC, refined by least squares on the inliers.
     if alive.size:
@@ -744,6 +832,13 @@ def _evaluate_class(
         high, ev.drop_m[alive], ev.drop_sectors[alive] = _elevated(grids, centres[alive], ev.centre_xyz[alive, 2], cfg)
         alive = reject(alive, high, "elevated")
     _tick("elevated")
+    # Step 3h: rough ground round the site (probe discs on a fixed lattice, so that a re-test
+    # of one site sees the probes the search that found it saw). Last: the costliest per site.
+    if alive.size and cfg.rough_area_radius_m > 0:
+        frac = _rough_fraction(fine, cnt, cent, _probe_lattice(centres[alive], cfg), centres[alive], cfg)
+        ev.rough_area_fraction[alive] = frac
+        alive = reject(alive, frac > cfg.rough_area_max_fraction, "rough_area")
+    _tick("rough_area")
     # Step 4: score, eq. 5.
     ev.reason[alive] = PASSED
     s = np.maximum(ev.sigma_z_m[alive], cfg.sigma_floor_m).astype(np.float64)
@@ -843,8 +938,9 @@ def _target_centres(xy: np.ndarray, radius_m: float, spacing_m: float) -> np.nda
 
 def relaxed_for_target(cfg: SiteSearchConfig, factor: float) -> SiteSearchConfig:
     """The thresholds a site already chosen is re-tested against: the noise-driven ones
-    (roughness, bumps, slope, plane inlier band and ratio, tipping torque) widened by `factor`
-    (hysteresis, so a site that passed does not flicker out as more noisy points arrive), the
+    (roughness, bumps, slope, plane inlier band and ratio, tipping torque, rough-area share)
+    widened by `factor` (hysteresis, so a site that passed does not flicker out as more noisy
+    points arrive), the
     edge distance less the margin, and another landable class no longer ends the region (the
     labels of close views flip between landable classes: the shipped model calls a paved quay
     sand from 4-9 m, which cut the chosen site's region and aborted eight descents in a row;
@@ -857,6 +953,7 @@ def relaxed_for_target(cfg: SiteSearchConfig, factor: float) -> SiteSearchConfig
         ransac_inlier_m=cfg.ransac_inlier_m * factor,
         max_slope_deg=cfg.max_slope_deg * factor, min_inlier_ratio=cfg.min_inlier_ratio / factor,
         max_torque_nm=cfg.torque_limit_nm * factor,
+        rough_area_max_fraction=min(cfg.rough_area_max_fraction * factor, 0.99),
         # the edge: a chosen site may use its margin (never closer than the footprint itself);
         # region edges come from projected labels and move by a cell or two as the map fills
         min_edge_distance_m=max(cfg.footprint_radius_m, cfg.edge_distance_limit_m - cfg.margin_m),

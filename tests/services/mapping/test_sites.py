@@ -25,7 +25,7 @@ from services.mapping.sites import (
 )
 from shared_schema.classes import BUILDING, GRASS, OBSTACLE, PAVED, VEGETATION, WATER
 
-NOISE_M = 0.03
+NOISE_M = 0.015
 DENSITY = 150.0  # points per m^2
 
 
@@ -87,19 +87,23 @@ def test_slope_15_deg_fails_slope():
     assert reason_at(pts5, lab5, (0.0, 0.0))[0] == "passed"
 
 
-def test_step_10cm_fails_unstable_and_25cm_fails_rough():
-    """A 10 cm step is within the plane tolerance that 3 cm noise needs (+-5 cm: one tilted
-    plane explains ~90% of the disc), so the geometric tests pass it; the gear model does
-    not: whatever the heading, feet stand on both levels and the vehicle rests tilted by
-    ~atan(0.1 / 0.55) ~ 10 deg, over the 8 deg limit. A 25 cm step is plainly rough."""
+def test_step_10cm_fails_rough_and_without_the_roughness_tests_unstable():
+    """A 10 cm step leaves +-5 cm about the best plane through the disc: rough by the
+    simulator's truth (3 cm), and on the bump test's limit (5 cm, 3 cells), so the defaults
+    reject it as rough or, where noise keeps the cells under it, unstable. With the roughness limits
+    widened to let it through (bumps 10 cm, sigma_z 5 cm, no rough-area test), the gear model
+    still rejects it: whatever the heading, feet stand on both levels and the vehicle rests
+    tilted by ~atan(0.1 / 0.55) ~ 10 deg, over the 8 deg limit. A 25 cm step is plainly rough."""
     pts, lab = cloud(-3, 3, -3, 3, lambda x, y: np.where(x > 0, 0.10, 0.0), seed=4)
     name, ev = reason_at(pts, lab, (0.0, 0.0))
+    assert name in ("rough", "unstable"), f"10 cm step failed for {name} (largest residual {ev.max_residual_m[0]:.3f})"
+    cfg = SiteSearchConfig(max_sigma_z_m=0.05, bump_height_m=0.10, rough_area_radius_m=0.0)
+    name, ev = reason_at(pts, lab, (0.0, 0.0), cfg=cfg)
     assert name == "unstable", f"10 cm step failed for {name} (sigma {ev.sigma_z_m[0]:.3f}, inliers {ev.inlier_ratio[0]:.2f})"
-    cfg = SiteSearchConfig()
     assert ev.torque_nm[0] > cfg.torque_limit_nm
     for side in (-2.0, 2.0):
         assert reason_at(pts, lab, (side, 0.0))[0] == "passed", f"flat side at x={side} rejected"
-    res = search_sites(pts, lab)
+    res = search_sites(pts, lab, config=cfg)
     assert res.rejected["unstable"] > 0, f"rejections {res.rejected}"
     # No site whose gear footprint (reach 0.51 m) straddles the step.
     assert all(abs(s.position_m[0]) > cfg.gear.reach_m - 0.13 for s in res.sites), "a site across the step"
@@ -123,6 +127,60 @@ def test_rock_15cm_fails_rough():
     assert res.rejected["rough"] > 0
     for s in res.sites:
         assert math.hypot(s.position_m[0] - 0.2, s.position_m[1] + 0.1) > 0.7 + 0.2, f"site on the rock {s.position_m}"
+
+
+def rubble(rocks_xy, height=0.08, radius=0.2):
+    """z_fn: flat ground with domes of `height` and `radius` at rocks_xy."""
+    rocks_xy = np.asarray(rocks_xy, dtype=float).reshape(-1, 2)
+
+    def z(x, y):
+        out = np.zeros_like(x)
+        for rx, ry in rocks_xy:
+            d = np.hypot(x - rx, y - ry)
+            out = np.maximum(out, height * np.sqrt(np.clip(1.0 - (d / radius) ** 2, 0.0, 1.0)))
+        return out
+
+    return z
+
+
+def test_clearing_in_rubble_fails_rough_area_but_a_lone_rock_nearby_does_not():
+    # 10 cm rocks on a 1.2 m lattice over a 10 x 10 m yard, except a clearing of 1.3 m round the
+    # origin: the site's own disc (0.7 m) holds no rock, so the disc tests pass it, but most of
+    # the discs round it are rough (rough_paved's rubble, where a chance smooth-looking disc
+    # was chosen and was rough in truth). Without the rough-area test it passes.
+    g = np.arange(-4.8, 4.81, 1.2)
+    rocks = np.array([(x, y) for x in g for y in g if math.hypot(x, y) > 1.3])
+    pts, lab = cloud(-5, 5, -5, 5, rubble(rocks, height=0.10, radius=0.25), seed=41)
+    name, ev = reason_at(pts, lab, (0.0, 0.0))
+    assert name == "rough_area", f"clearing in rubble failed for {name} (rough share {ev.rough_area_fraction[0]:.2f})"
+    assert ev.rough_area_fraction[0] > 2 * SiteSearchConfig().rough_area_max_fraction
+    assert ev.max_residual_m[0] < 0.05, f"the case needs a clear disc, residual {ev.max_residual_m[0]:.3f} m"
+    off = SiteSearchConfig(rough_area_radius_m=0.0)
+    assert reason_at(pts, lab, (0.0, 0.0), cfg=off)[0] == "passed"
+    res = search_sites(pts, lab)
+    assert res.best is None and res.rejected["rough_area"] > 0, f"a site in the rubble: {res.best} {res.rejected}"
+    # one rock 2.6 m off on a smooth yard: the site is not in a rough area
+    pts, lab = cloud(-5, 5, -5, 5, rubble([(2.6, 0.0)]), seed=42)
+    name, ev = reason_at(pts, lab, (0.0, 0.0))
+    assert name == "passed", f"site 2.6 m from one rock failed for {name} (rough share {ev.rough_area_fraction[0]:.2f})"
+    assert 0.0 < ev.rough_area_fraction[0] <= SiteSearchConfig().rough_area_max_fraction
+    assert reason_at(pts, lab, (2.6, 0.0))[0] == "rough", "the rock itself"
+
+
+def test_rough_area_probes_do_not_depend_on_the_candidates_asked():
+    # the re-test of one site (flight's target) sees the probes the full search saw
+    g = np.arange(-4.8, 4.81, 1.2)
+    rocks = np.array([(x, y) for x in g for y in g if x > 0.5])
+    pts, lab = cloud(-5, 5, -5, 5, rubble(rocks), seed=43)
+    xy = np.array([[x, y] for x in np.arange(-3.0, 0.01, 0.5) for y in np.arange(-2.0, 2.01, 0.5)])
+    many = evaluate_candidates(pts, lab, PAVED, xy)
+    for k in range(0, len(xy), 7):
+        one = evaluate_candidates(pts, lab, PAVED, xy[k:k + 1])
+        assert one.reason[0] == many.reason[k]
+        if not np.isnan(many.rough_area_fraction[k]):
+            assert one.rough_area_fraction[0] == pytest.approx(float(many.rough_area_fraction[k]))
+    fr = many.rough_area_fraction
+    assert np.nanmax(fr) > 0.15 and np.nanmin(fr) == 0.0, "the case needs sites on both sides of the rubble edge"
 
 
 def test_water_without_or_with_few_points_fails_too_few():
@@ -316,15 +374,20 @@ def test_target_moves_to_nearest_passing_candidate_or_fails_with_its_reason():
 
 
 def test_target_retest_has_hysteresis_on_noise_limits_only():
-    # 8 cm noise gives sigma_z ~5.4 cm: over the 5 cm limit for a new site, inside it for a
-    # chosen one (relax 1.25 -> 6.25 cm); a real 15 cm rock under the target still fails.
-    noisy = cloud(-3, 3, -3, 3, noise=0.08, seed=21)
-    name, ev = reason_at(*noisy, (0.0, 0.0))
-    assert name == "rough", f"the case needs a marginal rough site, got {name} sigma {ev.sigma_z_m[0]:.3f}"
-    strict = search_sites(*noisy, target=((0.0, 0.0), PAVED), target_radius_m=0.0)
-    relaxed = search_sites(*noisy, target=((0.0, 0.0), PAVED), target_radius_m=0.0, target_relax=1.25)
+    # A 5.8 cm mound under a low-noise map leaves ~5.3 cm residuals on its cells: over the
+    # 5 cm bump limit for a new site, inside it for a chosen one (relax 1.25 -> 6.25 cm); a
+    # real 15 cm rock under the target still fails.
+    def mound(x, y):
+        return np.where(np.hypot(x, y) < 0.2, 0.058, 0.0)
+
+    marginal = cloud(-3, 3, -3, 3, mound, noise=0.005, seed=21)
+    name, ev = reason_at(*marginal, (0.0, 0.0))
+    assert name == "rough", f"the case needs a marginal rough site, got {name} residual {ev.max_residual_m[0]:.3f}"
+    assert ev.max_residual_m[0] < 0.0625, f"residual {ev.max_residual_m[0]:.3f} m is not marginal"
+    strict = search_sites(*marginal, target=((0.0, 0.0), PAVED), target_radius_m=0.0)
+    relaxed = search_sites(*marginal, target=((0.0, 0.0), PAVED), target_radius_m=0.0, target_relax=1.25)
     assert strict.target is None and strict.target_reason == "rough"
-    assert relaxed.target is not None and relaxed.target_reason is None
+    assert relaxed.target is not None and relaxed.target_reason is None, relaxed.target_reason
 
     def rock(x, y):
         return np.where(np.hypot(x, y) < 0.25, 0.15, 0.0)

@@ -65,13 +65,14 @@ def test_an_empty_map_has_no_top():
 
 def test_sites_carry_their_corridor_and_a_bad_pose_leaves_them_without_one():
     from services.mapping.service import sites_message
-    from services.mapping.sites import search_sites
+    from services.mapping.sites import SiteSearchConfig, search_sites
     from shared_schema.classes import PAVED
 
     rng = np.random.default_rng(3)
     n = 16 * 16 * 60
     pts = np.c_[rng.uniform(-8, 8, n), rng.uniform(-8, 8, n), rng.normal(0, 0.01, n)]
-    res = search_sites(pts, np.full(n, PAVED))
+    # many sites (their scores on one flat pad are equal to noise), so that some are inner
+    res = search_sites(pts, np.full(n, PAVED), config=SiteSearchConfig(top_k=40))
     assert res.sites, res.rejected
     ok = sites_message(res, 1, 1, points=pts, from_m=np.array([0.0, 0.0, 8.0]))
     assert ok.transit_from_m is not None

@@ -112,3 +112,24 @@ def test_flat_roof_labelled_paved_is_not_chosen(tmp_path):
     assert j["safe"] is True, f"with the test the site is unsafe: {j}"
     assert abs(j["site"][2]) < 0.5, f"site {j['site']} is not on the ground"
     assert j["rejected"]["elevated"] > 0
+
+
+def test_rough_paved_rubble_is_not_chosen(tmp_path):
+    # rough_paved seed 1100, ground-truth labels: the area of interest is the 14 x 12 m rough
+    # patch (paved, bumps and rocks of 5-15 cm, kerbs). With the roughness limits of session 12
+    # (sigma_z 5 cm, bumps 10 cm, no rough-area test) the search picks a disc there that looks
+    # smooth in the sparse map and is rough in truth; with the defaults it does not. The first
+    # half checks the world still tempts the search; if a simulator change makes it stop, pick
+    # another seed.
+    old = tmp_path / "old.toml"
+    old.write_text("max_sigma_z_m = 0.05\nbump_height_m = 0.10\nrough_area_radius_m = 0.0\n")
+    rows = {}
+    for name, extra in (("new", []), ("old", ["--search-config", str(old)])):
+        out = tmp_path / f"{name}.json"
+        rc = main(["--world", "rough_paved:1100", "--modes", "gt", "--no-bench", "--json", str(out), *extra])
+        assert rc == 0
+        rows[name] = json.loads(out.read_text())["worlds"][0]["gt"]["sites"]
+    assert rows["old"]["safe"] is False and rows["old"]["why"].startswith("rough"), f"old limits: {rows['old']}"
+    j = rows["new"]
+    assert j["safe"] is not False, f"a rough site chosen: {j}"
+    assert j["rejected"]["rough"] + j["rejected"]["rough_area"] > rows["old"]["rejected"]["rough"]
