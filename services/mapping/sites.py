@@ -679,22 +679,26 @@ def _rough_fraction(fine: _Grid, cnt: np.ndarray, cent: np.ndarray, probes: np.n
     s = cfg.candidate_spacing_m
     nodes = np.round(probes / s).astype(np.int64)
     lo = nodes.min(axis=0)
-    shape = nodes.max(axis=0) - lo + 1
-    state = np.zeros(int(shape[0]) * int(shape[1]), dtype=np.int8)  # 0 untested, 1 smooth, 2 rough
+    width = int(nodes[:, 1].max() - lo[1]) + 1
+    keys = (nodes[:, 0] - lo[0]) * width + (nodes[:, 1] - lo[1])
+    order = np.argsort(keys, kind="stable")
+    keys = keys[order]
+    state = np.zeros(keys.shape[0], dtype=np.int8)  # 0 untested, 1 smooth, 2 rough; sorted by key
     for k in range(0, probes.shape[0], chunk):
-        d = _discs(fine, cnt, cent, probes[k:k + chunk], cfg)
+        sl = order[k:k + chunk]
+        d = _discs(fine, cnt, cent, probes[sl], cfg)
         ok = d.testable(cfg)
         st = np.zeros(ok.shape[0], dtype=np.int8)
         if ok.any():
             _, _, rough = _roughness(d.P[ok], d.valid[ok], cfg)
             st[ok] = np.where(rough, 2, 1)
-        n = nodes[k:k + chunk] - lo
-        state[n[:, 0] * shape[1] + n[:, 1]] = st
+        state[k:k + sl.shape[0]] = st
     st = _stencil_round(cfg.rough_area_radius_m / s)
     c = np.round(centres / s).astype(np.int64) - lo
     gi, gj = c[:, 0:1] + st[None, :, 0], c[:, 1:2] + st[None, :, 1]
-    inside = (gi >= 0) & (gi < shape[0]) & (gj >= 0) & (gj < shape[1])
-    v = np.where(inside, state[np.where(inside, gi * shape[1] + gj, 0)], 0)
+    q = gi * width + gj
+    pos = np.minimum(np.searchsorted(keys, q), keys.shape[0] - 1)
+    v = np.where((gj >= 0) & (gj < width) & (keys[pos] == q), state[pos], 0)
     tested = np.count_nonzero(v > 0, axis=1)
     return (np.count_nonzero(v == 2, axis=1) / np.maximum(tested, 1)).astype(np.float32)
 
