@@ -609,7 +609,6 @@ class _Discs:
     n_cells: np.ndarray  # (C,) valid cells
     n_raw: np.ndarray  # (C,) int64 class points in the disc
     zref: np.ndarray  # (C,) float64 mean height of the valid cells
-    flat: np.ndarray  # (C, S) flat fine-cell index
 
     def testable(self, cfg: SiteSearchConfig) -> np.ndarray:
         density = self.n_raw / (math.pi * cfg.candidate_radius_m ** 2)
@@ -639,7 +638,7 @@ def _discs(fine: _Grid, cnt: np.ndarray, cent: np.ndarray, centres: np.ndarray, 
     zref = np.where(valid, P64[:, :, 2], 0.0).sum(axis=1) / np.maximum(n_cells, 1)
     P64[:, :, 2] -= zref[:, None]
     P = np.where(valid[..., None], P64, 0.0).astype(np.float32)
-    return _Discs(P, valid, n_cells, n_raw, zref, flat)
+    return _Discs(P, valid, n_cells, n_raw, zref)
 
 
 def _roughness(P: np.ndarray, valid: np.ndarray, cfg: SiteSearchConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -944,12 +943,11 @@ def relaxed_for_target(cfg: SiteSearchConfig, factor: float) -> SiteSearchConfig
     """The thresholds a site already chosen is re-tested against: the noise-driven ones
     (roughness, bumps, slope, plane inlier band and ratio, tipping torque, rough-area share)
     widened by `factor` (hysteresis, so a site that passed does not flicker out as more noisy
-    points arrive), the
-    edge distance less the margin, and another landable class no longer ends the region (the
-    labels of close views flip between landable classes: the shipped model calls a paved quay
-    sand from 4-9 m, which cut the chosen site's region and aborted eight descents in a row;
-    water, buildings, obstacles and unobserved ground still end it, and the geometry is
-    re-tested as before); obstacle clearance and point density are kept as they are."""
+    points arrive), the edge distance less the margin, and another landable class no longer
+    ends the region (the labels of close views flip between landable classes: the shipped model
+    calls a paved quay sand from 4-9 m, which cut the chosen site's region and aborted eight
+    descents in a row; water, buildings, obstacles and unobserved ground still end it, and the
+    geometry is re-tested as before); obstacle clearance and point density are kept as they are."""
     if factor == 1.0:
         return cfg
     return dataclasses.replace(
