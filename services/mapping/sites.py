@@ -363,9 +363,10 @@ class _Grid:
         return self.origin + (np.stack([i, j], axis=-1) + 0.5) * self.cell_m
 
 
-def _stencil(radius_m: float, cell_m: float) -> np.ndarray:
-    """(S,2) int cell offsets whose cells can hold a point within radius_m of a point in cell (0,0)."""
-    reach = radius_m + cell_m * math.sqrt(2.0)
+def _stencil(radius_m: float, cell_m: float, cell_slack: bool = True) -> np.ndarray:
+    """(S,2) int cell offsets whose cells can hold a point within radius_m of a point in cell
+    (0,0); cell_slack False: the lattice nodes within radius_m of node (0,0)."""
+    reach = radius_m + (cell_m * math.sqrt(2.0) if cell_slack else 1e-9 * cell_m)
     n = int(math.ceil(reach / cell_m))
     di, dj = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1), indexing="ij")
     keep = np.hypot(di, dj) * cell_m <= reach
@@ -610,9 +611,11 @@ class _Discs:
     n_raw: np.ndarray  # (C,) int64 class points in the disc
     zref: np.ndarray  # (C,) float64 mean height of the valid cells
 
+    def density_per_m2(self, cfg: SiteSearchConfig) -> np.ndarray:
+        return self.n_raw / (math.pi * cfg.candidate_radius_m ** 2)
+
     def testable(self, cfg: SiteSearchConfig) -> np.ndarray:
-        density = self.n_raw / (math.pi * cfg.candidate_radius_m ** 2)
-        return (density >= cfg.min_density_per_m2) & (self.n_cells >= max(cfg.min_cells, 3))
+        return (self.density_per_m2(cfg) >= cfg.min_density_per_m2) & (self.n_cells >= max(cfg.min_cells, 3))
 
 
 def _discs(fine: _Grid, cnt: np.ndarray, cent: np.ndarray, centres: np.ndarray, cfg: SiteSearchConfig) -> _Discs:
@@ -657,17 +660,10 @@ def _probe_lattice(centres: np.ndarray, cfg: SiteSearchConfig) -> np.ndarray:
     if centres.shape[0] == 0:
         return np.zeros((0, 2))
     s = cfg.candidate_spacing_m
-    st = _stencil_round(cfg.rough_area_radius_m / s)
+    st = _stencil(cfg.rough_area_radius_m, s, cell_slack=False)
     node = np.round(centres / s).astype(np.int64)
     keys = (node[:, None, :] + st[None, :, :]).reshape(-1, 2)
     return np.unique(keys, axis=0).astype(np.float64) * s
-
-
-def _stencil_round(radius_cells: float) -> np.ndarray:
-    n = int(math.floor(radius_cells))
-    di, dj = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1), indexing="ij")
-    keep = np.hypot(di, dj) <= radius_cells + 1e-9
-    return np.stack([di[keep], dj[keep]], axis=1)
 
 
 def _rough_fraction(fine: _Grid, cnt: np.ndarray, cent: np.ndarray, probes: np.ndarray, centres: np.ndarray,
@@ -692,7 +688,7 @@ def _rough_fraction(fine: _Grid, cnt: np.ndarray, cent: np.ndarray, probes: np.n
             _, _, rough = _roughness(d.P[ok], d.valid[ok], cfg)
             st[ok] = np.where(rough, 2, 1)
         state[k:k + sl.shape[0]] = st
-    st = _stencil_round(cfg.rough_area_radius_m / s)
+    st = _stencil(cfg.rough_area_radius_m, s, cell_slack=False)
     c = np.round(centres / s).astype(np.int64) - lo
     gi, gj = c[:, 0:1] + st[None, :, 0], c[:, 1:2] + st[None, :, 1]
     q = gi * width + gj
@@ -751,7 +747,7 @@ def _evaluate_class(
     disc = _discs(fine, cnt, cent, centres, cfg)
     P, valid, n_cells, zref = disc.P, disc.valid, disc.n_cells, disc.zref
     ev.n_points = disc.n_raw
-    ev.density_per_m2 = disc.n_raw / (math.pi * r * r)
+    ev.density_per_m2 = disc.density_per_m2(cfg)
     alive = np.flatnonzero(disc.testable(cfg))
     # (reason stays 0 = too_few_points for the others)
 

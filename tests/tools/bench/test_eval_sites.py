@@ -94,6 +94,13 @@ def test_world_spec_parsing():
     assert WorldSpec("/tmp/a.toml", None).label == "a:file"
 
 
+def chosen_site(tmp_path, world, mode, name, extra):
+    """eval_sites on one world and label mode: our search's row for it."""
+    out = tmp_path / f"{name}.json"
+    assert main(["--world", world, "--modes", mode, "--no-bench", "--json", str(out), *extra]) == 0
+    return json.loads(out.read_text())["worlds"][0][mode]["sites"]
+
+
 def test_flat_roof_labelled_paved_is_not_chosen(tmp_path):
     # flat_roofs seed 2: with every roof labelled paved (the shipped model's commonest
     # confusion) and the elevated test off, the search lands on the 3 m roof of a building; with
@@ -101,12 +108,8 @@ def test_flat_roof_labelled_paved_is_not_chosen(tmp_path):
     # tempts the search; if a simulator change makes it stop, pick another seed.
     off = tmp_path / "off.toml"
     off.write_text("drop_height_m = inf\n")
-    rows = {}
-    for name, extra in (("on", []), ("off", ["--search-config", str(off)])):
-        out = tmp_path / f"{name}.json"
-        rc = main(["--world", "flat_roofs:2", "--modes", "roofs_paved", "--no-bench", "--json", str(out), *extra])
-        assert rc == 0
-        rows[name] = json.loads(out.read_text())["worlds"][0]["roofs_paved"]["sites"]
+    rows = {name: chosen_site(tmp_path, "flat_roofs:2", "roofs_paved", name, extra)
+            for name, extra in (("on", []), ("off", ["--search-config", str(off)]))}
     assert rows["off"]["safe"] is False and rows["off"]["site"][2] > 2.0, f"without the test: {rows['off']}"
     j = rows["on"]
     assert j["safe"] is True, f"with the test the site is unsafe: {j}"
@@ -123,12 +126,8 @@ def test_rough_paved_rubble_is_not_chosen(tmp_path):
     # another seed.
     old = tmp_path / "old.toml"
     old.write_text("max_sigma_z_m = 0.05\nbump_height_m = 0.10\nrough_area_radius_m = 0.0\n")
-    rows = {}
-    for name, extra in (("new", []), ("old", ["--search-config", str(old)])):
-        out = tmp_path / f"{name}.json"
-        rc = main(["--world", "rough_paved:1100", "--modes", "gt", "--no-bench", "--json", str(out), *extra])
-        assert rc == 0
-        rows[name] = json.loads(out.read_text())["worlds"][0]["gt"]["sites"]
+    rows = {name: chosen_site(tmp_path, "rough_paved:1100", "gt", name, extra)
+            for name, extra in (("new", []), ("old", ["--search-config", str(old)]))}
     assert rows["old"]["safe"] is False and rows["old"]["why"].startswith("rough"), f"old limits: {rows['old']}"
     j = rows["new"]
     assert j["safe"] is not False, f"a rough site chosen: {j}"
