@@ -57,7 +57,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from scipy import ndimage
@@ -70,6 +70,7 @@ log = logging.getLogger(__name__)
 REASONS: tuple[str, ...] = ("too_few_points", "rough", "no_plane", "slope", "unstable", "obstacle", "near_edge",
                             "elevated", "rough_area")
 PASSED = -1  # reason code of a candidate that passed every test
+_CHUNK = 2048  # candidates evaluated together (bounds the search's memory on a large map)
 
 # no_site reasons
 NO_SITE_EMPTY = "empty_map"
@@ -395,10 +396,12 @@ class _MapGrids:
 
     grid: _Grid
     count_labelled: np.ndarray  # (nx*ny,) int64, points with a label per cell
+    count_all: np.ndarray  # (nx*ny,) int64, points per cell
     count_label: np.ndarray  # (NUM_CLASSES, nx*ny) int64
     zmax: np.ndarray  # (nx*ny,) float64, -inf where empty
     points: np.ndarray  # (N,3) the points the grids were built from
     _surfaces: tuple[tuple[float, float], _Grid, np.ndarray, np.ndarray] | None = None  # lazily
+    _edges: dict[tuple, np.ndarray] = field(default_factory=dict)  # edge_distance_map's, by its inputs
 
     @staticmethod
     def build(clean: _Clean, cfg: SiteSearchConfig) -> _MapGrids:
@@ -412,7 +415,7 @@ class _MapGrids:
         count_label = np.bincount(lab[has] * ncell + cell[has], minlength=NUM_CLASSES * ncell).reshape(NUM_CLASSES, ncell)
         zmax = np.full(ncell, -np.inf)
         np.maximum.at(zmax, cell, clean.points[:, 2])
-        return _MapGrids(grid, count_label.sum(axis=0), count_label, zmax, clean.points)
+        return _MapGrids(grid, count_label.sum(axis=0), np.bincount(cell, minlength=ncell), count_label, zmax, clean.points)
 
     def surfaces(self, cell_m: float, step_m: float) -> tuple[_Grid, np.ndarray, np.ndarray]:
         """(grid, lowest z per cell (+inf where empty), surface label per cell) of the map on a
@@ -440,7 +443,14 @@ class _MapGrids:
         return self._surfaces[1], self._surfaces[2], self._surfaces[3]
 
     def edge_distance_map(self, class_index: int, cfg: SiteSearchConfig) -> np.ndarray:
-        """(nx*ny,) float32 distance, m, from each cell to the edge of the class's region."""
+        """(nx*ny,) float32 distance, m, from each cell to the edge of the class's region
+        (computed once per class and settings)."""
+        key = (class_index, cfg.other_landable_is_edge, cfg.edge_min_class_fraction, cfg.unobserved_gap_m)
+        if key not in self._edges:
+            self._edges[key] = self._edge_distance_map(class_index, cfg)
+        return self._edges[key]
+
+    def _edge_distance_map(self, class_index: int, cfg: SiteSearchConfig) -> np.ndarray:
         if cfg.other_landable_is_edge:
             cnt = self.count_label[class_index]
         else:
@@ -450,7 +460,14 @@ class _MapGrids:
         # by the camera) are no evidence of another class. Counted against the region they cut
         # a camera-covered pad into islands (a 14 m pad at 6 m gave only near_edge rejections);
         # a cell with no labelled point is unobserved, an edge unless a narrow gap below
+        # Ground with fewer echoes than a site needs (min_density_per_m2 over 3 x 3 cells: a
+        # pond's few returns, the fringe of the LiDAR's view) counts as unobserved too, so a disc
+        # cannot hang half over it on the density of its other half
         occupied = self.count_labelled > 0
+        if cfg.min_density_per_m2 > 0:
+            mean = ndimage.uniform_filter(self.count_all.reshape(nx, ny).astype(np.float64), size=3, mode="constant")
+            dense = mean / self.grid.cell_m ** 2 >= cfg.min_density_per_m2 * (1.0 - 1e-9)  # points per m^2
+            occupied &= dense.ravel()
         member = occupied & (cnt >= cfg.edge_min_class_fraction * np.maximum(self.count_labelled, 1))
         member = member.reshape(nx, ny)
         r = int(math.ceil(cfg.unobserved_gap_m / self.grid.cell_m))
@@ -662,8 +679,11 @@ def _probe_lattice(centres: np.ndarray, cfg: SiteSearchConfig) -> np.ndarray:
     s = cfg.candidate_spacing_m
     st = _stencil(cfg.rough_area_radius_m, s, cell_slack=False)
     node = np.round(centres / s).astype(np.int64)
-    keys = (node[:, None, :] + st[None, :, :]).reshape(-1, 2)
-    return np.unique(keys, axis=0).astype(np.float64) * s
+    lo = node.min(axis=0) + st.min(axis=0)
+    width = int(node[:, 1].max() + st[:, 1].max() - lo[1]) + 1
+    keys = ((node[:, None, 0] + st[None, :, 0] - lo[0]) * width + (node[:, None, 1] + st[None, :, 1] - lo[1])).ravel()
+    keys = np.unique(keys)  # one int64 key per node (np.unique over rows sorts far slower)
+    return np.stack([keys // width + lo[0], keys % width + lo[1]], axis=1).astype(np.float64) * s
 
 
 def _rough_fraction(fine: _Grid, cnt: np.ndarray, cent: np.ndarray, probes: np.ndarray, centres: np.ndarray,
@@ -720,7 +740,7 @@ def _evaluate_class(
 
     def _tick(name: str) -> None:
         now = time.perf_counter()
-        ev.timings_ms[name] = (now - t_last[0]) * 1e3
+        ev.timings_ms[name] = ev.timings_ms.get(name, 0.0) + (now - t_last[0]) * 1e3
         t_last[0] = now
 
     if C == 0 or cls.shape[0] == 0 or grids is None:
@@ -743,28 +763,49 @@ def _evaluate_class(
     cent = sums / np.maximum(cnt, 1)[:, None]
 
     _tick("fine_grid")
-    # Step 2: dense neighbourhoods (C, S) through the stencil.
+    # Steps 2-3h per chunk of candidates: the (C, S) discs and the gear's contact samples are
+    # the search's largest arrays, so a large map's search holds a chunk's worth at a time.
+    for k in range(0, C, _CHUNK):
+        _evaluate_chunk(ev, np.arange(k, min(C, k + _CHUNK)), centres, fine, cnt, cent, grids, class_index, cfg, rng,
+                        _tick)
+    # Step 4: score, eq. 5.
+    alive = np.flatnonzero(ev.reason == PASSED)
+    s = np.maximum(ev.sigma_z_m[alive], cfg.sigma_floor_m).astype(np.float64)
+    a = np.maximum(ev.alpha_rad[alive], cfg.alpha_floor_rad).astype(np.float64)
+    t = np.maximum(ev.torque_nm[alive], cfg.torque_floor_nm).astype(np.float64)
+    ev.score[alive] = 1.0 / (s * a * t)
+    _tick("score")
+    return ev
+
+
+def _evaluate_chunk(ev: CandidateEvaluation, idx: np.ndarray, all_centres: np.ndarray, fine: _Grid, cnt: np.ndarray,
+                    cent: np.ndarray, grids: _MapGrids, class_index: int, cfg: SiteSearchConfig,
+                    rng: np.random.Generator, tick: Callable[[str], None]) -> None:
+    """Steps 2-3h for the candidates idx (indices into ev's arrays, centres all_centres[idx]):
+    writes their measurements and reasons into ev (PASSED is left to the caller)."""
+    centres = all_centres[idx]
+    # Step 2: dense neighbourhoods (c, S) through the stencil.
     disc = _discs(fine, cnt, cent, centres, cfg)
     P, valid, n_cells, zref = disc.P, disc.valid, disc.n_cells, disc.zref
-    ev.n_points = disc.n_raw
-    ev.density_per_m2 = disc.density_per_m2(cfg)
-    alive = np.flatnonzero(disc.testable(cfg))
-    # (reason stays 0 = too_few_points for the others)
+    ev.n_points[idx] = disc.n_raw
+    ev.density_per_m2[idx] = disc.density_per_m2(cfg)
+    alive = np.flatnonzero(disc.testable(cfg))  # chunk-local; the others stay too_few_points (0)
 
-    def reject(idx: np.ndarray, failed: np.ndarray, reason: str) -> np.ndarray:
-        ev.reason[idx[failed]] = REASONS.index(reason)
-        return idx[~failed]
+    def reject(loc: np.ndarray, failed: np.ndarray, reason: str) -> np.ndarray:
+        ev.reason[idx[loc[failed]]] = REASONS.index(reason)
+        return loc[~failed]
 
-    _tick("gather")
+    tick("gather")
     # Step 3a: roughness about the least-squares plane.
     Pa, Va = P[alive], valid[alive]
     sigma, max_res, rough = _roughness(Pa, Va, cfg)
-    ev.sigma_z_m[alive] = sigma
-    ev.max_residual_m[alive] = max_res
+    ev.sigma_z_m[idx[alive]] = sigma
+    ev.max_residual_m[idx[alive]] = max_res
     keep = ~rough
     alive = reject(alive, rough, "rough")
     Pa, Va = Pa[keep], Va[keep]
-    _tick("rough")
+    del P, valid, disc
+    tick("rough")
     # Step 3b: batched RANSAC, refined by least squares on the inliers.
     if alive.size:
         p0, n0 = _ransac(Pa, n_cells[alive], cfg.ransac_iterations, cfg.ransac_inlier_m, cfg.ransac_eval_points, rng)
@@ -772,36 +813,37 @@ def _evaluate_class(
         mean, normal, _ = _batched_plane(Pa, inl)
         inl = (np.abs(_plane_distance(Pa, mean, normal)) < cfg.ransac_inlier_m) & Va
         ratio = np.count_nonzero(inl, axis=1) / np.maximum(np.count_nonzero(Va, axis=1), 1)
-        ev.inlier_ratio[alive] = ratio
+        ev.inlier_ratio[idx[alive]] = ratio
         # plane height at the centre (0, 0): mean_z - (nx * mean_x + ny * mean_y) / nz
         nz = np.maximum(normal[:, 2], 1e-6)
         z0 = mean[:, 2] - (normal[:, 0] * mean[:, 0] + normal[:, 1] * mean[:, 1]) / nz
-        ev.centre_xyz[alive, 2] = zref[alive] + z0
+        ev.centre_xyz[idx[alive], 2] = zref[alive] + z0
         no_plane = ratio < cfg.min_inlier_ratio
         keep = ~no_plane
         alive = reject(alive, no_plane, "no_plane")
-        Pa, Va, normal, z0 = Pa[keep], Va[keep], normal[keep], z0[keep]
-    _tick("ransac")
+        normal, z0 = normal[keep], z0[keep]
+    del Pa, Va
+    tick("ransac")
     # Step 3c: slope, eq. 4.
     if alive.size:
         alpha = np.arccos(np.clip(np.abs(normal[:, 2]), 0.0, 1.0)).astype(np.float32)
-        ev.alpha_rad[alive] = alpha
+        ev.alpha_rad[idx[alive]] = alpha
         steep = alpha > math.radians(cfg.max_slope_deg)
         keep = ~steep
         alive = reject(alive, steep, "slope")
-        Pa, Va, normal, z0 = Pa[keep], Va[keep], normal[keep], z0[keep]
-    _tick("slope")
+        normal, z0 = normal[keep], z0[keep]
+    tick("slope")
     # Step 3d: landing-gear stability at the best heading.
     if alive.size:
         heights = _contact_heights_grid(cfg.gear, fine, cnt, cent, centres[alive], zref[alive] + z0, normal)
         torque, yaw, _ = torque_from_heights(cfg.gear, heights)
-        ev.torque_nm[alive] = torque
-        ev.yaw_rad[alive] = yaw
+        ev.torque_nm[idx[alive]] = torque
+        ev.yaw_rad[idx[alive]] = yaw
         unstable = torque > cfg.torque_limit_nm
         keep = ~unstable
         alive = reject(alive, unstable, "unstable")
         normal = normal[keep]
-    _tick("gear")
+    tick("gear")
     # Step 3e: obstacles in the descent cylinder (any class, any height).
     if alive.size:
         g = grids.grid
@@ -812,40 +854,34 @@ def _evaluate_class(
         cxy = (st * g.cell_m)[None, :, :].astype(np.float32) + base[:, None, :].astype(np.float32)
         within = inside_g & (np.hypot(cxy[..., 0], cxy[..., 1]) <= cfg.descent_radius + 0.5 * g.cell_m)
         nz = np.maximum(normal[:, 2], 1e-6)
-        plane_z = ev.centre_xyz[alive, 2][:, None] - (normal[:, None, 0] * cxy[..., 0] + normal[:, None, 1] * cxy[..., 1]) / nz[:, None]
+        plane_z = (ev.centre_xyz[idx[alive], 2][:, None]
+                   - (normal[:, None, 0] * cxy[..., 0] + normal[:, None, 1] * cxy[..., 1]) / nz[:, None])
         above = np.where(within, zmax - plane_z, -np.inf).max(axis=1)
-        ev.obstacle_height_m[alive] = above
+        ev.obstacle_height_m[idx[alive]] = above
         blocked = above > cfg.obstacle_clearance_m
         alive = reject(alive, blocked, "obstacle")
-    _tick("obstacle")
+    tick("obstacle")
     # Step 3f: distance to the edge of the class's region.
     if alive.size:
-        edge = grids.edge_distance_map(class_index, cfg)
-        e = edge[grids.grid.flat(centres[alive])]
-        ev.edge_distance_m[alive] = e
+        e = grids.edge_distance_map(class_index, cfg)[grids.grid.flat(centres[alive])]
+        ev.edge_distance_m[idx[alive]] = e
         near = e < cfg.edge_distance_limit_m
         alive = reject(alive, near, "near_edge")
-    _tick("edge")
+    tick("edge")
     # Step 3g: not on a roof: no other surface far below, near the site.
     if alive.size and math.isfinite(cfg.drop_height_m):
-        high, ev.drop_m[alive], ev.drop_sectors[alive] = _elevated(grids, centres[alive], ev.centre_xyz[alive, 2], cfg)
+        high, drop, sectors = _elevated(grids, centres[alive], ev.centre_xyz[idx[alive], 2], cfg)
+        ev.drop_m[idx[alive]], ev.drop_sectors[idx[alive]] = drop, sectors
         alive = reject(alive, high, "elevated")
-    _tick("elevated")
+    tick("elevated")
     # Step 3h: rough ground round the site (probe discs on a fixed lattice, so that a re-test
     # of one site sees the probes the search that found it saw). Last: the costliest per site.
     if alive.size and cfg.rough_area_radius_m > 0:
         frac = _rough_fraction(fine, cnt, cent, _probe_lattice(centres[alive], cfg), centres[alive], cfg)
-        ev.rough_area_fraction[alive] = frac
+        ev.rough_area_fraction[idx[alive]] = frac
         alive = reject(alive, frac > cfg.rough_area_max_fraction, "rough_area")
-    _tick("rough_area")
-    # Step 4: score, eq. 5.
-    ev.reason[alive] = PASSED
-    s = np.maximum(ev.sigma_z_m[alive], cfg.sigma_floor_m).astype(np.float64)
-    a = np.maximum(ev.alpha_rad[alive], cfg.alpha_floor_rad).astype(np.float64)
-    t = np.maximum(ev.torque_nm[alive], cfg.torque_floor_nm).astype(np.float64)
-    ev.score[alive] = 1.0 / (s * a * t)
-    _tick("score")
-    return ev
+    tick("rough_area")
+    ev.reason[idx[alive]] = PASSED
 
 
 def _elevated(grids: _MapGrids, centres: np.ndarray, z_site: np.ndarray, cfg: SiteSearchConfig,

@@ -1,16 +1,20 @@
-"""Landing-site search (services/mapping/sites.py) on synthetic clouds with 3 cm noise.
+"""Landing-site search (services/mapping/sites.py) on synthetic clouds with 1.5 cm noise (the
+search gets voxel centroids, whose noise in eval_sites' maps is ~0.7-1.4 cm).
 
-Default config: candidate radius 0.7 m, max slope 8 deg, max sigma_z 5 cm, bumps over 10 cm,
-obstacle clearance 0.3 m in a 1.0 m descent cylinder, edge margin 0.7 m.
+Default config: candidate radius 0.7 m, max slope 8 deg, max sigma_z 3 cm, 3 cells over 5 cm
+bumps, rough area 15% within 2 m, obstacle clearance 0.3 m in a 1.0 m descent cylinder, edge
+margin 0.7 m.
 """
 
 from __future__ import annotations
 
 import math
+import tracemalloc
 
 import numpy as np
 import pytest
 
+from services.mapping import sites as sites_module
 from services.mapping.sites import (
     NO_SITE_ALL_REJECTED,
     NO_SITE_EMPTY,
@@ -183,6 +187,63 @@ def test_rough_area_probes_do_not_depend_on_the_candidates_asked():
     assert np.nanmax(fr) > 0.15 and np.nanmin(fr) == 0.0, "the case needs sites on both sides of the rubble edge"
 
 
+
+def mixed_yard(seed=44):
+    """A 24 x 24 m paved yard: rubble in one corner, a 12 deg ramp, a box, grass round it."""
+    g = np.arange(4.0, 11.0, 1.1)
+    rocks = np.array([(x, y) for x in g for y in g])
+    ramp = math.tan(math.radians(12))
+
+    def z(x, y):
+        return rubble(rocks)(x, y) + np.where(x < -6, ramp * (-6 - x), 0.0)
+
+    return merge(cloud(-12, 12, -12, 12, z, seed=seed), box(-2, 0, -2, 0, 1.5, seed=seed + 1),
+                 cloud(-14, 14, 12, 14, label=GRASS, seed=seed + 2))
+
+
+def test_candidates_evaluated_in_chunks_measure_as_in_one(monkeypatch):
+    pts, lab = mixed_yard()
+    whole = evaluate_candidates(pts, lab, PAVED)  # ~2,300 candidates: more than one chunk of 2048
+    assert whole.reason.size > sites_module._CHUNK
+    monkeypatch.setattr(sites_module, "_CHUNK", 97)
+    parts = evaluate_candidates(pts, lab, PAVED)
+    counts = whole.counts()
+    assert (whole.reason == PASSED).any() and all(counts[k] > 0 for k in ("rough", "slope", "obstacle", "rough_area")), counts
+    # the RANSAC hypotheses are drawn per chunk, so the inlier ratios may differ by a hair
+    # where a disc's plane is marginal; every deterministic measurement is the same
+    np.testing.assert_array_equal(parts.reason, whole.reason)
+    for name in ("n_points", "sigma_z_m", "max_residual_m", "rough_area_fraction", "edge_distance_m", "drop_m"):
+        np.testing.assert_array_equal(getattr(parts, name), getattr(whole, name), err_msg=name)
+    for name in ("alpha_rad", "torque_nm", "obstacle_height_m", "score"):
+        np.testing.assert_allclose(getattr(parts, name), getattr(whole, name), rtol=1e-3, atol=1e-4,
+                                   equal_nan=True, err_msg=name)
+
+
+def test_search_memory_is_bounded_by_the_chunk_not_the_map(monkeypatch):
+    # a 70 x 70 m map of level grass: ~19,600 candidates, all tested to the last step; the
+    # discs of all of them at once were ~0.5 GB (session 14: a 300k-point, 80 m map peaked at
+    # 698 MB in one chunk and 108 MB in chunks of 2048)
+    rng = np.random.default_rng(45)
+    n = 200_000
+    xy = rng.uniform(-35, 35, (n, 2))
+    pts = np.c_[xy, 0.3 * np.sin(xy[:, 0] / 9) + rng.normal(0, 0.008, n)]
+    lab = np.full(n, GRASS, dtype=np.int64)
+
+    def peak(chunk):
+        monkeypatch.setattr(sites_module, "_CHUNK", chunk)
+        tracemalloc.start()
+        try:
+            res = search_sites(pts, lab)
+            return tracemalloc.get_traced_memory()[1], res
+        finally:
+            tracemalloc.stop()
+
+    chunked, res = peak(2048)
+    one, res1 = peak(10**9)
+    assert res.best is not None and res.n_candidates > 15_000
+    assert res.best.position_m == pytest.approx(res1.best.position_m, abs=1e-9)
+    assert chunked < 0.35 * one, f"peak {chunked / 1e6:.0f} MB in chunks vs {one / 1e6:.0f} MB in one"
+
 def test_water_without_or_with_few_points_fails_too_few():
     # A 2 m wide water channel through a paved area: no echoes at all ...
     left = cloud(-4, -1, -3, 3, seed=6)
@@ -193,13 +254,20 @@ def test_water_without_or_with_few_points_fails_too_few():
     res = search_sites(pts, lab)
     assert res.rejected["too_few_points"] + res.rejected["near_edge"] > 0
     assert all(abs(s.position_m[0]) > 1 + 0.7 - 0.1 for s in res.sites), "a site over the water"
-    # ... or a few echoes the segmentation mislabelled as paved.
-    sparse = cloud(-1, 1, -3, 3, density=8.0, seed=8)
-    pts2, lab2 = merge(left, right, sparse)
-    name, ev = reason_at(pts2, lab2, (0.0, 0.0))
-    assert name == "too_few_points", f"sparse water failed for {name} (density {ev.density_per_m2[0]:.1f}/m^2)"
-    res2 = search_sites(pts2, lab2)
-    assert all(abs(s.position_m[0]) > 1 + 0.7 - 0.1 for s in res2.sites), "a site over sparse water"
+    # ... or a few echoes the segmentation mislabelled as paved. A disc half over them reaches
+    # the density on its dense half: the sparse ground must end the region (near_edge). Before
+    # session 14 two to three of the five sites lay 0.3-0.6 m from the water in four seeds of
+    # six (one even with the rough-area test); this test's seed passed by chance.
+    for seed in range(8, 14):
+        sparse = cloud(-1, 1, -3, 3, density=8.0, seed=seed)
+        pts2, lab2 = merge(left, right, sparse)
+        name, ev = reason_at(pts2, lab2, (0.0, 0.0))
+        assert name == "too_few_points", f"sparse water failed for {name} (density {ev.density_per_m2[0]:.1f}/m^2)"
+        for cfg in (None, SiteSearchConfig(rough_area_radius_m=0.0)):
+            res2 = search_sites(pts2, lab2, config=cfg)
+            assert len(res2.sites) >= 3, f"seed {seed}: the paved sides hold sites"
+            over = [s.position_m[:2] for s in res2.sites if abs(s.position_m[0]) <= 1 + 0.7 - 0.1]
+            assert not over, f"seed {seed}, {cfg}: sites over or beside sparse water at {over}"
 
 
 def test_priority_falls_through_to_grass():
