@@ -144,3 +144,12 @@ def clip_velocity_map(
     out[:2] = clip_norm(v[:2], max_xy_m_s)
     out[2] = min(max(float(v[2]), -max_down_m_s), max_up_m_s)
     return out
+
+
+def segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance from point p to the segment a-b (any dimension; a == b is a point)."""
+    p, a, b = (np.asarray(v, dtype=float) for v in (p, a, b))
+    ab = b - a
+    den = float(ab @ ab)
+    u = 0.0 if den <= 0.0 else min(1.0, max(0.0, float((p - a) @ ab) / den))
+    return float(np.linalg.norm(p - (a + u * ab)))

@@ -47,7 +47,7 @@ import numpy as np
 from shared_schema.classes import LANDING_PRIORITY, priority_rank
 from shared_schema.messages import COMMANDS, PHASES, TRACK_STATES
 
-from .geometry import camera_offset_to_map, clip_norm, clip_velocity_map
+from .geometry import camera_offset_to_map, clip_norm, clip_velocity_map, segment_distance
 
 logger = logging.getLogger(__name__)
 
@@ -177,6 +177,12 @@ class MissionConfig:
     # a person walking through is still about after the abort (the nearest-first re-selection
     # otherwise walked onto their path twice in the evaluation)
     hazard_memory_s: float = 30.0
+    # ... and where it is heading: the sightings within this many seconds of the newest (mapping
+    # keeps watching an abandoned site a while, services/mapping hazards.linger_s), fitted by a
+    # straight walk at constant speed, exclude sites near the path ahead of it for the rest of
+    # hazard_memory_s (a walker's next site was on their path: session 12). 0: sightings only.
+    hazard_track_window_s: float = 5.0
+    hazard_track_max_rms_m: float = 0.5  # worse fits (several movers, a turn) count as sightings only
     odometry_max_age_s: float = 1.0  # FINAL flies on telemetry corrected by the last odometry
     odometry_lost_timeout_s: float = 3.0
     # health and failsafes
@@ -272,6 +278,8 @@ class MissionConfig:
                 raise MissionConfigError(f"mission.{name}: must be > 0")
         if not self.map_alt_m < self.search_alt_m:
             raise MissionConfigError("mission.map_alt_m: must be below search_alt_m")
+        if not (self.hazard_track_window_s >= 0 and self.hazard_track_max_rms_m > 0):
+            raise MissionConfigError("mission.hazard_track_window_s: must be >= 0, hazard_track_max_rms_m > 0")
         if self.map_min_alt_m > self.map_alt_m:
             raise MissionConfigError("mission.map_min_alt_m: must not be above map_alt_m")
         if not self.descent_slow_height_m < self.descent_fast_height_m:
@@ -1275,7 +1283,37 @@ class Mission:
             return True
         keep = self.now_s - self.cfg.hazard_memory_s
         clear = self.cfg.site_clear_radius_m
-        return any(t >= keep and float(np.linalg.norm(xy - h)) <= clear + hr for t, h, hr in self._hazards)
+        if any(t >= keep and float(np.linalg.norm(xy - h)) <= clear + hr for t, h, hr in self._hazards):
+            return True
+        path = self._hazard_path()
+        return path is not None and segment_distance(xy, path[0], path[1]) <= clear + path[2]
+
+    def _hazard_path(self) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """(start, end, radius) of the path ahead of a hazard seen moving: from where the
+        newest sighting puts it to where it walks by the time that sighting is forgotten
+        (hazard_memory_s; from there, not from where it would be now: it may have stopped, as the
+        simulator's walker does); None when the recent sightings are too few (5), span under 1 s,
+        move slower than 0.3 m/s (a parked car: its sightings exclude it) or are not one straight
+        walk."""
+        w = self.cfg.hazard_track_window_s
+        keep = self.now_s - self.cfg.hazard_memory_s
+        recent = [h for h in self._hazards if h[0] >= keep]
+        if w <= 0 or len(recent) < 5:
+            return None
+        t_new = max(h[0] for h in recent)
+        track = [h for h in recent if h[0] >= t_new - w]
+        t = np.array([h[0] for h in track]) - t_new
+        if len(track) < 5 or t.max() - t.min() < 1.0:
+            return None
+        xy = np.array([h[1] for h in track])
+        A = np.c_[np.ones_like(t), t]
+        coef, *_ = np.linalg.lstsq(A, xy, rcond=None)  # (2, 2): position at t_new, velocity
+        rms = float(np.sqrt(np.mean(np.sum((A @ coef - xy) ** 2, axis=1))))
+        v = coef[1]
+        if rms > self.cfg.hazard_track_max_rms_m or not 0.3 <= float(np.linalg.norm(v)) <= 4.0:
+            return None
+        # where it is by the time its newest sighting is forgotten
+        return coef[0], coef[0] + v * self.cfg.hazard_memory_s, max(h[2] for h in track)
 
     def _best_site(self, sites) -> Site | None:
         ok = [s for s in sites if s.score >= self.cfg.min_site_score and not self._excluded(s)]

@@ -35,12 +35,15 @@ class HazardConfig:
     # (evaluation, default 120) when the record held only the disc and one cell of slack
     static_margin_m: float = 1.0
     static_slack_m: float = 0.5
+    # the site may move this far from where the watch began (the re-test refines the target as
+    # the map fills) and the watch follows it: the static record reaches this much farther
+    follow_m: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.radius_m > 0 and self.min_height_m > 0 and self.cell_m > 0 and self.self_radius_m >= 0):
             raise ValueError(f"HazardConfig: radius, height and cell must be > 0, self radius >= 0: {self}")
-        if not (self.static_margin_m >= 0 and self.static_slack_m >= 0):
-            raise ValueError(f"HazardConfig: static margin and slack must be >= 0: {self}")
+        if not (self.static_margin_m >= 0 and self.static_slack_m >= 0 and self.follow_m >= 0):
+            raise ValueError(f"HazardConfig: static margin, slack and follow distance must be >= 0: {self}")
         if self.min_points < 1:
             raise ValueError(f"HazardConfig.min_points must be >= 1, got {self.min_points}")
 
@@ -55,18 +58,22 @@ class Intrusion:
 
 
 class SiteWatch:
-    """The watch over one site: the static record is taken from the map when it is made."""
+    """The watch over one site: the static record is taken from the map when it is made, round
+    where the site was then (`origin`); the watched disc is round `site`, which `move` updates."""
 
     def __init__(self, site_xyz: np.ndarray, map_points: np.ndarray, config: HazardConfig | None = None) -> None:
         self.cfg = cfg = config or HazardConfig()
         self.site = np.asarray(site_xyz, dtype=np.float64).reshape(3).copy()
         if not np.all(np.isfinite(self.site)):
             raise ValueError(f"SiteWatch: site {site_xyz!r} is not finite")
-        # cells each side of the centre: the disc, the static margin and the slack
-        self.n = int(np.ceil((cfg.radius_m + cfg.static_margin_m + cfg.static_slack_m) / cfg.cell_m)) + 1
+        self.origin = self.site.copy()
+        # cells each side of the origin: the disc, how far it may follow the site, the static
+        # margin and the slack
+        reach = cfg.radius_m + cfg.follow_m + cfg.static_margin_m
+        self.n = int(np.ceil((reach + cfg.static_slack_m) / cfg.cell_m)) + 1
         occupied = np.zeros((2 * self.n + 1, 2 * self.n + 1), dtype=bool)
         pts = np.asarray(map_points, dtype=np.float64).reshape(-1, 3)
-        tall = self._tall(pts, cfg.radius_m + cfg.static_margin_m)
+        tall = self._tall(pts, reach)
         ij, ok = self._cells(pts[tall])
         occupied[ij[ok, 0], ij[ok, 1]] = True
         # slack: a static object's edge moves by the LiDAR's noise and the sweep's pose error
@@ -78,8 +85,17 @@ class SiteWatch:
         r = self.cfg.radius_m if radius_m is None else radius_m
         return fin & (d <= r) & (pts[:, 2] - self.site[2] > self.cfg.min_height_m)
 
+    def move(self, site_xyz: np.ndarray) -> bool:
+        """Watch the disc round site_xyz from now on, with the same static record; False (and
+        nothing changed) when it is not finite or over follow_m from the origin (a new watch)."""
+        site = np.asarray(site_xyz, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(site)) or np.hypot(*(site[:2] - self.origin[:2])) > self.cfg.follow_m + 1e-9:
+            return False
+        self.site = site.copy()
+        return True
+
     def _cells(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ij = np.floor((pts[:, :2] - self.site[:2]) / self.cfg.cell_m + 0.5).astype(np.int64) + self.n
+        ij = np.floor((pts[:, :2] - self.origin[:2]) / self.cfg.cell_m + 0.5).astype(np.int64) + self.n
         ok = np.all((ij >= 0) & (ij <= 2 * self.n), axis=1)
         return ij, ok
 

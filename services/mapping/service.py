@@ -164,13 +164,18 @@ class HazardSettings(StrictModel):
     static_margin_m: float = Field(1.0, ge=0)
     static_slack_m: float = Field(0.5, ge=0)
     # the watch (and its record of what stood there already) is kept while the target moves less
-    # than this (the re-test's refinements); a target farther off is a new site and a new watch
+    # than this (the re-test's refinements), its disc following the target; a target farther off
+    # is a new site and a new watch
     rewatch_distance_m: float = Field(1.5, gt=0)
+    # a site given up (an abort, a new target) is watched this much longer: what walked in is
+    # seen walking on, and flight's mission reads its heading from the sightings
+    # (mission.hazard_track_window_s) so that the next site is not on its path. 0: stop at once
+    linger_s: float = Field(10.0, ge=0)
 
     def core(self) -> HazardConfig:
         return HazardConfig(radius_m=self.radius_m, min_height_m=self.min_height_m, min_points=self.min_points,
                             self_radius_m=self.self_radius_m, static_margin_m=self.static_margin_m,
-                            static_slack_m=self.static_slack_m)
+                            static_slack_m=self.static_slack_m, follow_m=self.rewatch_distance_m)
 
 
 class SnapshotSettings(StrictModel):
@@ -291,6 +296,7 @@ class MappingService(Service):
         self.pub_map = bus.publisher(MAPPING_MAP)
         self.pub_hazard = bus.publisher(MAPPING_HAZARDS)
         self._watch: SiteWatch | None = None
+        self._lingering: list[tuple[int, SiteWatch]] = []  # (watched until, stamp ns; the watch)
         self._lio_counts: dict[str, int] = {}
         self._last_odo: msg.Odometry | None = None
         self._map_stamp_ns = 0
@@ -343,6 +349,7 @@ class MappingService(Service):
         self.lio.reset(keep_state=True)
         self.semantic = SemanticVoxelMap(self.config.fusion.voxel_size_m, max_voxels=self.config.fusion.max_voxels)
         self._watch = None
+        self._lingering = []
         self._map_gen += 1
         self.stats.count("map_resets")
 
@@ -418,6 +425,7 @@ class MappingService(Service):
             # put sites where they are not; drop it and say so at once
             self.semantic = SemanticVoxelMap(self.config.fusion.voxel_size_m, max_voxels=self.config.fusion.max_voxels)
             self._watch = None
+            self._lingering = []
             self.stats.count("site_map_dropped_lio_rebuilt")
             self._map_gen += 1
             log.warning("LIO map rebuilt after refused registrations: site map dropped")
@@ -433,22 +441,29 @@ class MappingService(Service):
     def _watch_site(self, points_map: np.ndarray, labels: np.ndarray, vehicle_xyz: np.ndarray, stamp_ns: int) -> None:
         h = self.config.hazards
         target = self._target() if h.enabled else None
-        if target is None:
+        site = None if target is None else target[0]
+        if self._watch is not None and (site is None or not self._watch.move(site)):
+            if h.linger_s > 0:  # given up: watched a while longer (HazardSettings.linger_s)
+                self._lingering.append((stamp_ns + int(h.linger_s * 1e9), self._watch))
             self._watch = None
-            return
-        site = target[0]
-        if self._watch is None or np.linalg.norm(self._watch.site[:2] - site[:2]) > h.rewatch_distance_m:
+        self._lingering = [(until, w) for until, w in self._lingering if until > stamp_ns][-4:]
+        if site is not None and self._watch is None:
             pts = self.semantic.points()
-            near = np.hypot(pts[:, 0] - site[0], pts[:, 1] - site[1]) <= h.radius_m + h.static_margin_m + 0.5
+            reach = h.radius_m + h.rewatch_distance_m + h.static_margin_m + 0.5
+            near = np.hypot(pts[:, 0] - site[0], pts[:, 1] - site[1]) <= reach
             self._watch = SiteWatch(site, pts[near], h.core())
             log.info("watching the site at %s for intrusions", np.round(site, 2).tolist())
-        hit = self._watch.check(points_map, labels, vehicle_xyz)
-        if hit is None:
-            return
-        self.stats.count("hazards_published")
-        log.warning("%s on the site: %d points, %.2f m from its centre", hit.kind, hit.n_points, hit.distance_m)
-        self.pub_hazard.put(msg.Hazard(stamp_ns=stamp_ns, kind=hit.kind, position_m=hit.position_m,
-                                       radius_m=hit.radius_m, n_points=hit.n_points, site_m=self._watch.site.copy()))
+        watches = ([] if self._watch is None else [self._watch]) + [w for _, w in self._lingering]
+        for w in watches:
+            hit = w.check(points_map, labels, vehicle_xyz)
+            if hit is None:
+                continue
+            self.stats.count("hazards_published")
+            current = w is self._watch
+            log.log(logging.WARNING if current else logging.INFO, "%s on the %s site: %d points, %.2f m from its centre",
+                    hit.kind, "target" if current else "abandoned", hit.n_points, hit.distance_m)
+            self.pub_hazard.put(msg.Hazard(stamp_ns=stamp_ns, kind=hit.kind, position_m=hit.position_m,
+                                           radius_m=hit.radius_m, n_points=hit.n_points, site_m=w.site.copy()))
 
     def _fuse(self, points_map: np.ndarray, T_map_body: np.ndarray, stamp_ns: int) -> np.ndarray:
         f = self.config.fusion

@@ -1139,6 +1139,67 @@ def test_a_site_near_a_recent_hazard_is_not_chosen_until_the_hazard_is_old():
     assert not r2.mission._excluded(near), "a hazard older than hazard_memory_s still excludes"
 
 
+
+def _walk_through(r: Scenario, start_xy, v_xy, seconds: float, period_s: float = 0.1, wobble_m: float = 0.1):
+    """A person's sightings (mapping's watch, one per sweep) walking from start_xy at v_xy."""
+    rng = np.random.default_rng(7)
+    p0, v = np.asarray(start_xy, float), np.asarray(v_xy, float)
+    t0 = r.t
+    while r.t - t0 < seconds:
+        xy = p0 + v * (r.t - t0) + rng.normal(0.0, wobble_m, 2)
+        r.send(M.Hazard(r.t, "person", np.r_[xy, 0.0], 0.4))
+        r.run(period_s)
+
+
+@pytest.mark.parametrize("track_s", [5.0, 0.0])
+def test_the_next_site_is_not_on_the_path_of_a_person_walking_through(track_s):
+    # A person walks through the site along +y at 1.3 m/s (abort) and is watched crossing it
+    # (mapping keeps watching a site given up). The best alternative, 7 m on along their path,
+    # is beyond the 2 m round any sighting but where they will be in ~4 s: it is passed over for
+    # the one off the path, unless the heading is not used (hazard_track_window_s = 0).
+    r = Scenario(M.MissionConfig(**FAST, hazard_memory_s=20.0, hazard_track_window_s=track_s))
+    on_path = M.Site(r.site_lio() + np.array([0.0, 7.0, 0.0]), 8.0, 0.0)
+    off_path = M.Site(r.site_lio() + np.array([-7.0, 0.0, 0.0]), 4.0, 0.0)
+    r.extra_sites = [on_path, off_path]
+    _in_final_low(r)
+    site = r.site_lio()[:2]
+    _walk_through(r, site + [0.0, -2.2], [0.0, 1.3], 3.4)  # aborts at the first sighting
+    assert any("person entered" in n.text for n in r.of(M.Notice)), "no abort for the person"
+    r.run_until(lambda r: r.phase == M.FINAL, 40, "next site")
+    chosen = r.mission._site.position
+    if track_s > 0:
+        assert np.allclose(chosen, off_path.position), f"chose {chosen}: on the walker's path"
+        start, end, _ = r.mission._hazard_path()
+        heading = (end - start) / np.linalg.norm(end - start)
+        assert heading @ np.array([0.0, 1.0]) > 0.98, f"heading {heading}"
+        assert np.linalg.norm(start - (site + [0.0, 2.2])) < 0.6, f"last seen at {start}"
+    else:
+        assert np.allclose(chosen, on_path.position), "control: without the heading the better site is chosen"
+        assert r.mission._hazard_path() is None
+
+
+def test_a_hazard_standing_still_or_several_hazards_give_no_path():
+    r = Scenario(M.MissionConfig(**FAST, hazard_memory_s=20.0))
+    site = r.site_lio()[:2]
+    _walk_through(r, site + [3.0, 0.0], [0.0, 0.0], 3.0)  # a parked car: its sightings only
+    assert r.mission._hazard_path() is None
+    r2 = Scenario(M.MissionConfig(**FAST, hazard_memory_s=20.0))
+    for k in range(30):  # two people seen in turn, 6 m apart: not one straight walk
+        xy = site + ([3.0, 0.0] if k % 2 else [-3.0, 0.0]) + [0.0, 0.13 * k]
+        r2.send(M.Hazard(r2.t, "person", np.r_[xy, 0.0], 0.4))
+        r2.run(0.1)
+    assert r2.mission._hazard_path() is None
+    # one walk, then long after it: forgotten with its sightings
+    r3 = Scenario(M.MissionConfig(**FAST, hazard_memory_s=20.0))
+    _walk_through(r3, site, [1.0, 0.0], 3.0)
+    assert r3.mission._hazard_path() is not None
+    far_ahead = M.Site(np.r_[site + [15.0, 0.0], 0.0], 4.0, 0.0)
+    assert r3.mission._excluded(far_ahead), "15 m ahead of a 1 m/s walker, within the memory's 20 s"
+    r3.run(21.0)
+    assert r3.mission._hazard_path() is None and not r3.mission._excluded(far_ahead)
+    with pytest.raises(M.MissionConfigError):
+        M.MissionConfig(**FAST, hazard_track_window_s=-1.0)
+
 def test_final_follows_mapping_retest_of_its_site_not_the_ranking():
     # The site drops out of the top-k (another class took priority) and its score halves: the
     # re-test still passes it, so the landing goes on, onto the re-tested position.

@@ -120,3 +120,31 @@ def test_the_watch_needs_no_map_and_then_everything_tall_is_new():
     watch = SiteWatch(SITE, np.zeros((0, 3)))
     hit = watch.check(np.concatenate([ground(rng), column(rng, SITE[:2])]), np.full(4060, GRASS), VEHICLE)
     assert hit is not None and hit.kind == "obstacle" and hit.distance_m < 0.3
+
+
+def test_the_watch_follows_the_site_as_the_retest_moves_it():
+    # The re-test moves the target 1.4 m east as the map fills. The watched disc follows it: a
+    # person 1.7 m east of the new centre (3.1 m from where the watch began, outside its first
+    # disc) is an intrusion at once; a bush 3.2 m from the first centre (beyond the static
+    # record's 3 m without follow_m; 1.9 m from the new one) was in the map when the watch
+    # began and is not. (Session 14: the disc stayed
+    # where the watch began and a walker was reported ~1 s late, 1 m inside the moved site.)
+    rng = np.random.default_rng(4)
+    cfg = HazardConfig(follow_m=1.5)
+    bush_xy = SITE[:2] + [3.2, 0.5]
+    watch = SiteWatch(SITE, np.concatenate([ground(rng, radius=5.0, n=9000), column(rng, bush_xy, height=1.0)]), cfg)
+    moved = SITE + np.array([1.4, 0.0, 0.02])
+    sweep = np.concatenate([ground(rng, radius=5.0, n=5000), column(rng, bush_xy + [0.03, 0.0], height=1.0, n=40)])
+    person = column(rng, moved[:2] + [1.7, -0.4], n=50)
+    assert watch.check(np.concatenate([sweep, person]), None, VEHICLE) is None, "the first disc does not reach it"
+    assert watch.move(moved)
+    assert watch.check(sweep, None, VEHICLE) is None, "the bush was there when the watch began"
+    hit = watch.check(np.concatenate([sweep, person]), None, VEHICLE)
+    assert hit is not None and 1.3 < hit.distance_m < 1.8, hit
+    assert hit.position_m[2] == pytest.approx(moved[2])
+    # farther than follow_m from where it began, or not finite: a new watch is needed
+    assert not watch.move(SITE + np.array([1.6, 0.0, 0.0]))  # and the watch stays where it was
+    assert not watch.move(np.array([np.nan, 0.0, 0.0]))
+    assert np.allclose(watch.site, moved)
+    with pytest.raises(ValueError):
+        HazardConfig(follow_m=-1.0)

@@ -23,6 +23,7 @@ from shared_schema import messages as m  # noqa: E402
 from shared_schema.classes import GRASS, PAVED, SAND  # noqa: E402
 from shared_schema.keys import (  # noqa: E402
     FLIGHT_STATE,
+    MAPPING_HAZARDS,
     MAPPING_MAP,
     MAPPING_ODOMETRY,
     MAPPING_SITES,
@@ -273,3 +274,56 @@ def test_a_stop_lets_the_site_search_in_flight_publish_before_the_session_closes
         assert counts.get("site_searches", 0) == before + 1, counts
         assert "site_search_error" not in drops and "site_search_cut_by_stop" not in counts, (counts, drops)
         assert sites.drain(), "the search in flight at the stop published nothing"
+
+
+def test_a_site_given_up_is_watched_a_while_longer(mapping, client_settings):
+    """A person walks into the site being landed on and on through it; the landing is given up
+    (flight's target goes) at 1 s. The watch goes on for hazards.linger_s (10 s), so flight sees
+    them walk on (its mission reads the heading from the sightings), then stops."""
+    deadline = time.monotonic() + 10.0
+    while not hasattr(mapping, "pub_hazard") and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert mapping.config.hazards.linger_s == 10.0
+    site = np.array([5.0, 0.0, 0.0])
+    target = [(site, PAVED)]
+    mapping._target = lambda: target[0]  # as from flight/state; no sweeps reach the service here
+    g = np.arange(-6.0, 6.01, 0.25)
+    ground = np.array([(site[0] + x, y, 0.0) for x in g for y in g])
+    rng = np.random.default_rng(3)
+
+    def person(xy):
+        a, r, z = rng.uniform(0, 2 * np.pi, 60), rng.uniform(0, 0.2, 60), rng.uniform(0.2, 1.7, 60)
+        return np.c_[xy[0] + r * np.cos(a), xy[1] + r * np.sin(a), z]
+
+    keys = Keys("mp")
+    got = Fifo(256)
+    with open_session(client_settings) as s:
+        bus = Bus(s, keys)
+        bus.subscribe(MAPPING_HAZARDS, got.put)
+        time.sleep(0.5)
+        t0 = time.time_ns()
+        walked = []
+        for k in range(40):  # 4 s at 10 sweeps/s, walking +y at 1.3 m/s from 2.5 m before the site
+            t = 0.1 * k
+            if t >= 1.0:
+                target[0] = None  # aborted: flight has no target any more
+            xy = site[:2] + np.array([0.0, -2.5 + 1.3 * t])
+            walked.append((t, xy))
+            pts = np.vstack([ground, person(xy)])
+            mapping._watch_site(pts, np.full(len(pts), -1, np.int16), np.array([0.0, 0.0, 8.0]), t0 + int(t * 1e9))
+        # 11.5 s after the start (10.5 s after the abort) someone stands on it again: not watched
+        pts = np.vstack([ground, person(site[:2])])
+        mapping._watch_site(pts, np.full(len(pts), -1, np.int16), np.array([0.0, 0.0, 8.0]), t0 + int(11.5e9))
+        deadline = time.monotonic() + 5.0
+        seen = []
+        while time.monotonic() < deadline:
+            seen.extend(got.drain())
+            time.sleep(0.1)
+    ts = np.array([(h.stamp_ns - t0) / 1e9 for h in seen])
+    assert ts.size >= 20, f"{ts.size} hazards"
+    assert (ts >= 1.0).sum() >= 15, f"after the abort: {np.sort(ts)}"  # inside 2 m from 0.15 s to ~3.2 s
+    assert ts.max() < 11.0, "watched past linger_s"
+    for h, t in zip(seen, ts, strict=True):
+        assert np.allclose(h.site_m, site), h.site_m
+        xy = dict((round(tw, 1), p) for tw, p in walked)[round(float(t), 1)]
+        assert np.linalg.norm(h.position_m[:2] - xy) < 0.2, (t, h.position_m, xy)
