@@ -327,15 +327,17 @@ class LandingSites(Message):
 
 @message("hazard")
 class Hazard(Message):
-    """Something new standing on the site flight is landing on (its FlightState target), seen in
-    one LiDAR sweep: the mission aborts when it is within its clear radius of the site."""
+    """Something new standing on the site flight is landing on (its FlightState target), or on
+    one it gave up within the last few seconds (mapping's hazards.linger_s), seen in one LiDAR
+    sweep: the mission aborts when it is within its clear radius of its own site, and remembers
+    every sighting (where a walker heads)."""
 
     stamp_ns: int  # the sweep's
     kind: Annotated[str, OneOf("person", "vehicle", "obstacle")]
     position_m: Annotated[np.ndarray, Arr(F8, (3,))]  # map frame
     radius_m: float
     n_points: int
-    site_m: Annotated[np.ndarray, Arr(F8, (3,))]  # the target it was found on
+    site_m: Annotated[np.ndarray, Arr(F8, (3,))]  # the site it was found on (the target, or one given up)
 
     def validate(self) -> None:
         _now_ok(self.stamp_ns)

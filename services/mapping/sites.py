@@ -12,18 +12,20 @@ stopping at the first class that yields a valid site:
    first failing test of each:
    - too_few_points: raw point density in the disc below `min_density_per_m2`
      (unobserved ground or water, which returns few LiDAR echoes);
+   - near_edge: the distance from the centre to the edge of the class's region (cells of
+     other labels, unobserved cells, and cells with fewer echoes round them than
+     `min_density_per_m2`) below `min_edge_distance_m` (a lookup, so it comes before the
+     costly tests);
    - rough: sigma_z, the RMS distance of the disc's cell centroids from their
      least-squares plane, above `max_sigma_z_m`, or at least `bump_min_points` centroids
      more than `bump_height_m` from it (a rock, a hole);
    - no_plane: a batched RANSAC (`ransac_iterations` hypotheses per candidate), refined by
      least squares on its inliers, explains less than `min_inlier_ratio` of the disc;
    - slope: alpha = arccos(|v_up . n|) above `max_slope_deg` (eq. 4);
-   - unstable: the landing-gear tipping torque T at the best heading (gear.py) above the
-     limit;
    - obstacle: any map point, of any class, more than `obstacle_clearance_m` above the
      site plane within `descent_radius_m` (the descent cylinder);
-   - near_edge: the distance from the centre to the edge of the class's region (cells of
-     other labels, or unobserved cells) below `min_edge_distance_m`;
+   - unstable: the landing-gear tipping torque T at the best heading (gear.py) above the
+     limit;
    - elevated: the site stands on a surface above the ground around it (a flat roof, a car,
      a container: flat and level to every test above, and a roof is often labelled paved by
      the camera). The lowest map point per `surface_cell_m` cell is split into surfaces where
@@ -796,7 +798,14 @@ def _evaluate_chunk(ev: CandidateEvaluation, idx: np.ndarray, all_centres: np.nd
         return loc[~failed]
 
     tick("gather")
-    # Step 3a: roughness about the least-squares plane.
+    # Step 3a: distance to the edge of the class's region: a lookup per candidate, and the
+    # commonest rejection in most maps, so the costly tests below skip those candidates.
+    if alive.size:
+        e = grids.edge_distance_map(class_index, cfg)[grids.grid.flat(centres[alive])]
+        ev.edge_distance_m[idx[alive]] = e
+        alive = reject(alive, e < cfg.edge_distance_limit_m, "near_edge")
+    tick("edge")
+    # Step 3b: roughness about the least-squares plane.
     Pa, Va = P[alive], valid[alive]
     sigma, max_res, rough = _roughness(Pa, Va, cfg)
     ev.sigma_z_m[idx[alive]] = sigma
@@ -806,7 +815,7 @@ def _evaluate_chunk(ev: CandidateEvaluation, idx: np.ndarray, all_centres: np.nd
     Pa, Va = Pa[keep], Va[keep]
     del P, valid, disc
     tick("rough")
-    # Step 3b: batched RANSAC, refined by least squares on the inliers.
+    # Step 3c: batched RANSAC, refined by least squares on the inliers.
     if alive.size:
         p0, n0 = _ransac(Pa, n_cells[alive], cfg.ransac_iterations, cfg.ransac_inlier_m, cfg.ransac_eval_points, rng)
         inl = (np.abs(_plane_distance(Pa, p0, n0)) < cfg.ransac_inlier_m) & Va
@@ -824,7 +833,7 @@ def _evaluate_chunk(ev: CandidateEvaluation, idx: np.ndarray, all_centres: np.nd
         normal, z0 = normal[keep], z0[keep]
     del Pa, Va
     tick("ransac")
-    # Step 3c: slope, eq. 4.
+    # Step 3d: slope, eq. 4.
     if alive.size:
         alpha = np.arccos(np.clip(np.abs(normal[:, 2]), 0.0, 1.0)).astype(np.float32)
         ev.alpha_rad[idx[alive]] = alpha
@@ -833,17 +842,6 @@ def _evaluate_chunk(ev: CandidateEvaluation, idx: np.ndarray, all_centres: np.nd
         alive = reject(alive, steep, "slope")
         normal, z0 = normal[keep], z0[keep]
     tick("slope")
-    # Step 3d: landing-gear stability at the best heading.
-    if alive.size:
-        heights = _contact_heights_grid(cfg.gear, fine, cnt, cent, centres[alive], zref[alive] + z0, normal)
-        torque, yaw, _ = torque_from_heights(cfg.gear, heights)
-        ev.torque_nm[idx[alive]] = torque
-        ev.yaw_rad[idx[alive]] = yaw
-        unstable = torque > cfg.torque_limit_nm
-        keep = ~unstable
-        alive = reject(alive, unstable, "unstable")
-        normal = normal[keep]
-    tick("gear")
     # Step 3e: obstacles in the descent cylinder (any class, any height).
     if alive.size:
         g = grids.grid
@@ -860,14 +858,16 @@ def _evaluate_chunk(ev: CandidateEvaluation, idx: np.ndarray, all_centres: np.nd
         ev.obstacle_height_m[idx[alive]] = above
         blocked = above > cfg.obstacle_clearance_m
         alive = reject(alive, blocked, "obstacle")
+        normal, z0 = normal[~blocked], z0[~blocked]
     tick("obstacle")
-    # Step 3f: distance to the edge of the class's region.
+    # Step 3f: landing-gear stability at the best heading.
     if alive.size:
-        e = grids.edge_distance_map(class_index, cfg)[grids.grid.flat(centres[alive])]
-        ev.edge_distance_m[idx[alive]] = e
-        near = e < cfg.edge_distance_limit_m
-        alive = reject(alive, near, "near_edge")
-    tick("edge")
+        heights = _contact_heights_grid(cfg.gear, fine, cnt, cent, centres[alive], zref[alive] + z0, normal)
+        torque, yaw, _ = torque_from_heights(cfg.gear, heights)
+        ev.torque_nm[idx[alive]] = torque
+        ev.yaw_rad[idx[alive]] = yaw
+        alive = reject(alive, torque > cfg.torque_limit_nm, "unstable")
+    tick("gear")
     # Step 3g: not on a roof: no other surface far below, near the site.
     if alive.size and math.isfinite(cfg.drop_height_m):
         high, drop, sectors = _elevated(grids, centres[alive], ev.centre_xyz[idx[alive], 2], cfg)

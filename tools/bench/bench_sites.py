@@ -15,6 +15,7 @@ Usage: python -m tools.bench.bench_sites [--sizes 50000 200000 1000000] [--repea
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import platform
@@ -141,6 +142,15 @@ def run(sizes: list[int], repeat: int, loop_max: int) -> list[dict]:
         n_cand = int(ev.reason.size)
         per_cand, n_loop, loop_passed = loop_open3d(pts, labels, PAVED, cfg, loop_max)
         loop_total = per_cand * n_cand
+        class_ms = sum(steps.values())
+        # the loop's own tests in the vectorised search: its fine-grid, gather, roughness, RANSAC
+        # and slope steps on the same candidates, with the loop's thresholds (no edge test before
+        # them, a 0.3 m spread instead of the roughness limits)
+        like_cfg = dataclasses.replace(cfg, min_edge_distance_m=0.0, max_sigma_z_m=0.3, bump_height_m=1e3)
+        like_ms = math.inf
+        for _ in range(repeat):
+            t = _evaluate_class(clean, grids, PAVED, None, like_cfg, np.random.default_rng(0)).timings_ms
+            like_ms = min(like_ms, sum(t.get(k, 0.0) for k in ("fine_grid", "gather", "rough", "ransac", "slope")))
         t0 = time.perf_counter()
         slp = px4_slp_search(pts, labels, centre_xy=np.array([-6.0, 4.0]))
         t_slp = time.perf_counter() - t0
@@ -156,6 +166,9 @@ def run(sizes: list[int], repeat: int, loop_max: int) -> list[dict]:
                 "loop_passed": loop_passed,
                 "loop_total_ms": loop_total * 1e3,
                 "speedup": loop_total / best,
+                "first_class_ms": class_ms,
+                "loop_tests_ms": like_ms,
+                "speedup_loop_tests": loop_total * 1e3 / max(like_ms, 1e-6),
                 "best_site": None if res.best is None else [round(v, 2) for v in res.best.position_m],
                 "best_class": None if res.best is None else res.best.class_name,
                 "rejected": res.rejected,
@@ -182,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
             f" {r['speedup']:>7.1f}x  {r['best_class']} {r['best_site']}"
         )
         print(f"{'':>9} steps ms: {r['steps_ms']} (grids {r['grids_ms']:.1f}); px4_slp {r['px4_slp_ms']:.1f} ms")  # noqa: T201
+        print(f"{'':>9} the loop's tests alone: {r['loop_tests_ms']:.1f} ms, {r['speedup_loop_tests']:.1f}x the loop; "  # noqa: T201
+              f"the first class's whole evaluation {r['first_class_ms']:.1f} ms")
         print(f"{'':>9} rejected: {r['rejected']}")  # noqa: T201
     if args.json:
         with open(args.json, "w") as f:

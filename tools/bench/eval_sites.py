@@ -460,11 +460,14 @@ def markdown(rows: list[dict[str, Any]], summary: dict[str, dict[str, Any]], ben
                  f"{_fmt(r['truth']['safe_exists'])} | {_fmt(r['truth']['best_interior_m'])} | " + " | ".join(cells) + " |")
     if bench:
         L += ["", "Runtime (tools.bench.bench_sites terrain; best of the repeats; loop = per-candidate Open3D "
-              "segment_plane):", "",
-              "| points | candidates | search ms | grids ms | loop ms | speedup | px4_slp ms |", "|---|---|---|---|---|---|---|"]
+              "segment_plane with the density, spread and slope tests; search = every test and class; the loop's "
+              "tests = the search's fine-grid, gather, roughness, RANSAC and slope steps on the same candidates):", "",
+              "| points | candidates | search ms | grids ms | loop ms | speedup | the loop's tests ms | speedup on them | px4_slp ms |",
+              "|---|---|---|---|---|---|---|---|---|"]
         for b in bench:
             L.append(f"| {b['n_points']} | {b['n_candidates']} | {b['search_ms']:.1f} | {b['grids_ms']:.1f} | "
-                     f"{b['loop_total_ms']:.1f} | {b['speedup']:.2f}x | {b['px4_slp_ms']:.1f} |")
+                     f"{b['loop_total_ms']:.1f} | {b['speedup']:.2f}x | {b['loop_tests_ms']:.1f} | "
+                     f"{b['speedup_loop_tests']:.1f}x | {b['px4_slp_ms']:.1f} |")
         L += ["", "Steps (ms, first class): " + "; ".join(
             f"{b['n_points']}: " + ", ".join(f"{k} {v}" for k, v in b["steps_ms"].items() if v >= 0.5) for b in bench)]
     return "\n".join(L) + "\n"

@@ -256,8 +256,8 @@ def test_water_without_or_with_few_points_fails_too_few():
     assert all(abs(s.position_m[0]) > 1 + 0.7 - 0.1 for s in res.sites), "a site over the water"
     # ... or a few echoes the segmentation mislabelled as paved. A disc half over them reaches
     # the density on its dense half: the sparse ground must end the region (near_edge). Before
-    # session 14 two to three of the five sites lay 0.3-0.6 m from the water in four seeds of
-    # six (one even with the rough-area test); this test's seed passed by chance.
+    # session 14, 1-3 of the five sites lay within 0.6 m of the water's edge in 5 of these 6
+    # seeds with the rough-area test off, and in 3 of 6 with it on; this test's one seed passed.
     for seed in range(8, 14):
         sparse = cloud(-1, 1, -3, 3, density=8.0, seed=seed)
         pts2, lab2 = merge(left, right, sparse)
@@ -288,15 +288,20 @@ def test_priority_falls_through_to_grass():
 
 def test_obstacle_above_site_rejects_it():
     ground = cloud(-3, 3, -3, 3, seed=11)
-    # An overhanging branch 1.5 m up, 0.5 m from the centre: few points, so the cells stay
-    # paved by majority and only the descent-cylinder test can see it.
+    # An overhanging branch 1.5 m up, 0.5 m from the centre, that the camera did not label:
+    # only the descent-cylinder test can see it (any class, any height).
     rng = np.random.default_rng(12)
     branch = np.c_[rng.uniform(0.4, 0.6, 30), rng.uniform(-0.1, 0.1, 30), rng.uniform(1.4, 1.6, 30)]
     pts = np.concatenate([ground[0], branch])
-    lab = np.concatenate([ground[1], np.full(30, VEGETATION)])
+    lab = np.concatenate([ground[1], np.full(30, -1)])
     name, ev = reason_at(pts, lab, (0.0, 0.0))
     assert name == "obstacle", f"branch over the site failed for {name}"
     assert 1.3 < ev.obstacle_height_m[0] < 1.7, f"obstacle height {ev.obstacle_height_m[0]:.2f} m"
+    assert ev.edge_distance_m[0] >= 0.7, "the unlabelled branch does not end the region"
+    # labelled vegetation, its cell is not paved: the region's edge (a lookup, tested first)
+    lab_v = np.concatenate([ground[1], np.full(30, VEGETATION)])
+    name, ev = reason_at(pts, lab_v, (0.0, 0.0))
+    assert name == "near_edge" and ev.edge_distance_m[0] < 0.7, f"labelled branch over the site failed for {name}"
     assert reason_at(*ground, (0.0, 0.0))[0] == "passed"
     assert reason_at(pts, lab, (-2.0, 0.0))[0] == "passed", "a site 2.5 m from the branch rejected"
     # A person standing on the pad (labelled paved by mistake) is an obstacle too.
