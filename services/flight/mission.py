@@ -245,6 +245,10 @@ class MissionConfig:
     approval_timeout_s: float = 60.0
     final_timeout_s: float = 120.0
     hold_timeout_s: float = 120.0
+    # the hold after the autopilot link came back ends on its own once the link has stayed up
+    # this long, and the held phase goes on (0: the operator resumes, or hold_timeout_s returns).
+    # A 3 s telemetry gap on a starved host ended an evaluation trial in a return (session 14)
+    link_resume_after_s: float = 10.0
     aborted_timeout_s: float = 30.0
     return_timeout_s: float = 300.0
     landed_timeout_s: float = 10.0
@@ -278,6 +282,8 @@ class MissionConfig:
                 raise MissionConfigError(f"mission.{name}: must be > 0")
         if not self.map_alt_m < self.search_alt_m:
             raise MissionConfigError("mission.map_alt_m: must be below search_alt_m")
+        if not self.link_resume_after_s >= 0:
+            raise MissionConfigError("mission.link_resume_after_s: must be >= 0")
         if not (self.hazard_track_window_s >= 0 and self.hazard_track_max_rms_m > 0):
             raise MissionConfigError("mission.hazard_track_window_s: must be >= 0, hazard_track_max_rms_m > 0")
         if self.map_min_alt_m > self.map_alt_m:
@@ -694,6 +700,7 @@ class Mission:
         self._alive: dict[str, bool] = {}
         self._gcs_gone_since: float | None = None  # every ground station gone since (mission clock)
         self.link_ok = True
+        self._link_up_since = 0.0  # when the autopilot link last came back
         self._battery_action_done = False
         self._battery_low = False  # the low-battery landing is on: no new search, home if no site
         # phase context
@@ -1133,6 +1140,7 @@ class Mission:
         if self.link_ok:
             return
         self.link_ok = True
+        self._link_up_since = float(ev.now_s)
         self._notice("info", "autopilot link restored")
         if self.phase not in TERMINAL and self.phase not in (PREFLIGHT, LANDED) and self._airborne():
             self._enter_hold("link", resume=self.phase if self.phase != HOLD else self._resume,
@@ -1829,7 +1837,12 @@ class Mission:
         self._velocity(np.array([v_xy[0], v_xy[1], vz]), self._site.yaw_rad)
 
     def _step_hold(self) -> None:
-        return  # the autopilot holds (Hold sent on entry)
+        # the autopilot holds (Hold sent on entry); a hold for a link that came back ends once
+        # the link has stayed up link_resume_after_s
+        c = self.cfg
+        if (self._hold_kind == "link" and c.link_resume_after_s > 0 and self.link_ok
+                and self.now_s - self._link_up_since >= c.link_resume_after_s):
+            self._resume_from_hold(f"autopilot link up for {c.link_resume_after_s:.0f} s")
 
     def _step_aborted(self) -> None:
         c = self.cfg

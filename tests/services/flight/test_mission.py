@@ -1351,6 +1351,32 @@ def test_link_lost_stops_commanding_and_restore_holds():
     assert r.phase == M.APPROACH
 
 
+
+@pytest.mark.parametrize("resume_after_s", [10.0, 0.0])
+def test_a_link_that_stays_back_resumes_the_held_phase_on_its_own(resume_after_s):
+    # A 3 s telemetry gap in SEARCH (session 14's evaluation: a starved host) must not end the
+    # mission in a return when the link then stays up; a link that flaps does not resume it.
+    r = Scenario(M.MissionConfig(**FAST, link_resume_after_s=resume_after_s))
+    r.to_phase(M.SEARCH)
+    r.send(M.LinkLost(r.t, "no telemetry for 3.1 s"))
+    r.run(3)
+    r.send(M.LinkRestored(r.t))
+    assert r.phase == M.HOLD and r.mission.state().hold_kind == "link"
+    r.run(6)
+    r.send(M.LinkLost(r.t, "again"))
+    r.run(1)
+    r.send(M.LinkRestored(r.t))
+    r.run(7)
+    assert r.phase == M.HOLD, "resumed on a link up for 7 s"
+    if resume_after_s > 0:
+        r.run(3.5)
+        assert r.phase == M.SEARCH and "link up" in r.mission.reason, r.mission.reason
+    else:
+        r.run(r.cfg.hold_timeout_s - 7.0)
+        assert r.phase == M.RETURN, "without the resume the hold times out into a return"
+    with pytest.raises(M.MissionConfigError):
+        M.MissionConfig(**FAST, link_resume_after_s=-1.0)
+
 def test_battery_low_lands_at_best_known_site_now():
     r = Scenario()
     r.to_phase(M.APPROACH)
