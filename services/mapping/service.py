@@ -16,6 +16,7 @@ on it (hazards.py) -> `mapping/hazards`, which the mission aborts on at once.
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -123,6 +124,12 @@ class FusionSettings(StrictModel):
 class SitesSettings(StrictModel):
     rate_hz: float = Field(2.0, gt=0, le=20)
     search_radius_m: float = Field(30.0, gt=0)  # search the map within this distance of the vehicle
+    # while a search takes longer than this the radius shrinks (not below min_search_radius_m),
+    # and it grows back when searches are quicker: a 300k-voxel map searched 30 m round took
+    # ~460 ms on this 2-core machine (soak i), so the 2 Hz of rate_hz was 1.5 Hz and the search
+    # held most of a core. 0: always search_radius_m. The target's neighbourhood is always searched.
+    search_budget_s: float = Field(0.3, ge=0)
+    min_search_radius_m: float = Field(10.0, gt=0)
     # SiteSearchConfig fields; 20 sites for the ground station and SELECT's choice. Tighter
     # roughness (max_sigma_z_m 0.02, bump_height_m 0.05) halved unsafe picks in eval_sites (4 -> 2
     # of 32, missed 1 -> 4) and two eval trials landed on 6.8/9.6 cm bumps with these defaults,
@@ -148,6 +155,8 @@ class SitesSettings(StrictModel):
     @model_validator(mode="after")
     def _check_search(self) -> SitesSettings:
         SiteSearchConfig.from_dict(dict(self.search))  # unknown or bad keys stop start-up
+        if self.min_search_radius_m > self.search_radius_m:
+            raise ValueError("sites.min_search_radius_m must not exceed sites.search_radius_m")
         return self
 
 
@@ -191,6 +200,16 @@ class MappingConfig(ServiceConfig):
     snapshot: SnapshotSettings = Field(default_factory=SnapshotSettings)
     hazards: HazardSettings = Field(default_factory=HazardSettings)
 
+
+
+def next_search_radius(radius_m: float, elapsed_s: float, settings: SitesSettings) -> float:
+    """The search radius after a search over radius_m took elapsed_s: scaled by
+    sqrt(budget / elapsed) (a search's cost grows with the area), at most 0.7x down and 1.25x up
+    per search, within [min_search_radius_m, search_radius_m]; search_radius_m without a budget."""
+    if settings.search_budget_s <= 0 or not math.isfinite(elapsed_s):
+        return settings.search_radius_m
+    f = min(1.25, max(0.7, math.sqrt(settings.search_budget_s / max(elapsed_s, 1e-3))))
+    return min(settings.search_radius_m, max(settings.min_search_radius_m, radius_m * f))
 
 class PoseHistory:
     """Recent body poses; `at(t)` interpolates (translation linear, rotation nearest of the two
@@ -297,6 +316,7 @@ class MappingService(Service):
         self.pub_hazard = bus.publisher(MAPPING_HAZARDS)
         self._watch: SiteWatch | None = None
         self._lingering: list[tuple[int, SiteWatch]] = []  # (watched until, stamp ns; the watch)
+        self._search_radius_m = self.config.sites.search_radius_m  # next_search_radius adapts it
         self._lio_counts: dict[str, int] = {}
         self._last_odo: msg.Odometry | None = None
         self._map_stamp_ns = 0
@@ -566,7 +586,8 @@ class MappingService(Service):
     def _work(self, pts, lab, conf, centre, map_stamp_ns, do_sites, do_snap, target=None, gen=None) -> None:
         try:
             if do_sites:
-                near = np.linalg.norm(pts[:, :2] - centre[:2], axis=1) <= self.config.sites.search_radius_m
+                radius = self._search_radius_m
+                near = np.linalg.norm(pts[:, :2] - centre[:2], axis=1) <= radius
                 if target is not None:  # the target's neighbourhood is searched even when far
                     near |= np.linalg.norm(pts[:, :2] - target[0][:2], axis=1) <= (
                         self.config.sites.target_radius_m + self.site_config.candidate_radius_m + 1.0)
@@ -574,8 +595,11 @@ class MappingService(Service):
                 res = search_sites(pts[near], lab[near], conf[near], self.site_config, target=target,
                                    target_radius_m=self.config.sites.target_radius_m,
                                    target_relax=self.config.sites.target_relax)
+                elapsed = time.perf_counter() - t0
                 self.stats.count("site_searches")
-                self.stats.count("site_search_ms_total", int((time.perf_counter() - t0) * 1000))
+                self.stats.count("site_search_ms_total", int(elapsed * 1000))
+                self._search_radius_m = next_search_radius(radius, elapsed, self.config.sites)
+                self.stats.set("site_search_radius_dm", int(round(self._search_radius_m * 10)))
                 if gen is not None and gen != self._map_gen:
                     self.stats.count("site_search_of_dropped_map")
                     return

@@ -43,7 +43,9 @@ def _mapping(tmp_path: Path, client_settings, name: str) -> tuple[MappingService
     cfg = MappingConfig(vehicle_id=VEHICLE, zenoh=client_settings, calibration=str(cpath),
                         # every site, not the top 20: over this flat ground most reach the
                         # score's ceiling, and the replay may pick any of them first
-                        sites={"rate_hz": 2.0, "search_radius_m": 12.0, "search": {"top_k": 500}})
+                        # and the same area in both runs whatever the machine's speed (no budget)
+                        sites={"rate_hz": 2.0, "search_radius_m": 12.0, "search_budget_s": 0.0,
+                               "search": {"top_k": 500}})
     svc = MappingService(cfg)
     t = threading.Thread(target=svc.run, daemon=True, name=f"mapping-{name}")
     t.start()

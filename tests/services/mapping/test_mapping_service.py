@@ -14,7 +14,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent / "lio"))
 import lio_synth as synth  # noqa: E402
 
 from services.mapping.lio import LioPipeline  # noqa: E402
-from services.mapping.service import LioSettings, MappingConfig, MappingService  # noqa: E402
+from services.mapping.service import (  # noqa: E402
+    LioSettings,
+    MappingConfig,
+    MappingService,
+    SitesSettings,
+    next_search_radius,
+)
 from services.runtime import Bus, Fifo, open_session  # noqa: E402
 from services.runtime.calibration import Calibration  # noqa: E402
 from services.runtime.config import dump_toml  # noqa: E402
@@ -327,3 +333,25 @@ def test_a_site_given_up_is_watched_a_while_longer(mapping, client_settings):
         assert np.allclose(h.site_m, site), h.site_m
         xy = dict((round(tw, 1), p) for tw, p in walked)[round(float(t), 1)]
         assert np.linalg.norm(h.position_m[:2] - xy) < 0.2, (t, h.position_m, xy)
+
+
+def test_the_search_radius_keeps_a_big_maps_search_within_its_budget():
+    """A search's cost grows with the area searched: on a map where 30 m round cost 0.46 s
+    (soak i), the radius settles where a search takes the 0.3 s budget, grows back to 30 m
+    when the map is cheap again, and never goes under the floor."""
+    s = SitesSettings()
+    assert (s.search_radius_m, s.search_budget_s, s.min_search_radius_m) == (30.0, 0.3, 10.0)
+    r, cost = s.search_radius_m, lambda r: 0.46 * (r / 30.0) ** 2
+    for _ in range(12):
+        r = next_search_radius(r, cost(r), s)
+    assert 23.0 < r < 25.5 and abs(cost(r) - 0.3) < 0.03, (r, cost(r))
+    for _ in range(8):  # the map thinned out (a reset): quick searches, back to the full radius
+        r = next_search_radius(r, 0.02, s)
+    assert r == 30.0
+    for _ in range(20):
+        r = next_search_radius(r, 5.0, s)
+    assert r == 10.0, "floor"
+    assert next_search_radius(12.0, 5.0, SitesSettings(search_budget_s=0.0)) == 30.0, "no budget: fixed radius"
+    assert next_search_radius(12.0, float("nan"), s) == 30.0
+    with pytest.raises(ValueError):
+        SitesSettings(search_radius_m=8.0)  # under the 10 m floor
