@@ -447,7 +447,8 @@ class _MapGrids:
     def edge_distance_map(self, class_index: int, cfg: SiteSearchConfig) -> np.ndarray:
         """(nx*ny,) float32 distance, m, from each cell to the edge of the class's region
         (computed once per class and settings)."""
-        key = (class_index, cfg.other_landable_is_edge, cfg.edge_min_class_fraction, cfg.unobserved_gap_m)
+        key = (class_index, cfg.other_landable_is_edge, cfg.edge_min_class_fraction, cfg.unobserved_gap_m,
+               cfg.min_density_per_m2)
         if key not in self._edges:
             self._edges[key] = self._edge_distance_map(class_index, cfg)
         return self._edges[key]
@@ -673,49 +674,28 @@ def _roughness(P: np.ndarray, valid: np.ndarray, cfg: SiteSearchConfig) -> tuple
     return sigma, max_res.astype(np.float32), (sigma > cfg.max_sigma_z_m) | (bumps >= cfg.bump_min_points)
 
 
-def _probe_lattice(centres: np.ndarray, cfg: SiteSearchConfig) -> np.ndarray:
-    """(K,2) probe centres: the nodes of the candidate_spacing_m lattice (anchored at the map
-    origin) within rough_area_radius_m of any centre."""
-    if centres.shape[0] == 0:
-        return np.zeros((0, 2))
+def _rough_fraction(fine: _Grid, cnt: np.ndarray, cent: np.ndarray, centres: np.ndarray, cfg: SiteSearchConfig,
+                    chunk: int = 4096) -> np.ndarray:
+    """Share of the testable probe discs round each centre that fail the roughness test; 0
+    where none is testable. The probes are the nodes of the candidate_spacing_m lattice
+    (anchored at the map origin) within rough_area_radius_m of the centre's nearest node, so
+    one site's re-test sees the probes the search that found it saw."""
     s = cfg.candidate_spacing_m
     st = _stencil(cfg.rough_area_radius_m, s, cell_slack=False)
-    node = np.round(centres / s).astype(np.int64)
-    lo = node.min(axis=0) + st.min(axis=0)
-    width = int(node[:, 1].max() + st[:, 1].max() - lo[1]) + 1
-    keys = ((node[:, None, 0] + st[None, :, 0] - lo[0]) * width + (node[:, None, 1] + st[None, :, 1] - lo[1])).ravel()
-    keys = np.unique(keys)  # one int64 key per node (np.unique over rows sorts far slower)
-    return np.stack([keys // width + lo[0], keys % width + lo[1]], axis=1).astype(np.float64) * s
-
-
-def _rough_fraction(fine: _Grid, cnt: np.ndarray, cent: np.ndarray, probes: np.ndarray, centres: np.ndarray,
-                    cfg: SiteSearchConfig, chunk: int = 4096) -> np.ndarray:
-    """Share of the testable probe discs within rough_area_radius_m of each centre (the
-    lattice nodes round the centre's nearest node) that fail the roughness test; 0 where none
-    is testable."""
-    s = cfg.candidate_spacing_m
-    nodes = np.round(probes / s).astype(np.int64)
-    lo = nodes.min(axis=0)
-    width = int(nodes[:, 1].max() - lo[1]) + 1
-    keys = (nodes[:, 0] - lo[0]) * width + (nodes[:, 1] - lo[1])
-    order = np.argsort(keys, kind="stable")
-    keys = keys[order]
-    state = np.zeros(keys.shape[0], dtype=np.int8)  # 0 untested, 1 smooth, 2 rough; sorted by key
+    nodes = np.round(centres / s).astype(np.int64)[:, None, :] + st[None, :, :]  # (C, S, 2)
+    lo = nodes.reshape(-1, 2).min(axis=0)
+    width = int(nodes[..., 1].max() - lo[1]) + 1
+    # one int64 key per node (np.unique over rows sorts far slower); inverse: each centre's probes
+    keys, inverse = np.unique((nodes[..., 0] - lo[0]) * width + (nodes[..., 1] - lo[1]), return_inverse=True)
+    probes = np.stack([keys // width + lo[0], keys % width + lo[1]], axis=1).astype(np.float64) * s
+    state = np.zeros(keys.shape[0], dtype=np.int8)  # 0 untested, 1 smooth, 2 rough
     for k in range(0, probes.shape[0], chunk):
-        sl = order[k:k + chunk]
-        d = _discs(fine, cnt, cent, probes[sl], cfg)
+        d = _discs(fine, cnt, cent, probes[k:k + chunk], cfg)
         ok = d.testable(cfg)
-        st = np.zeros(ok.shape[0], dtype=np.int8)
         if ok.any():
             _, _, rough = _roughness(d.P[ok], d.valid[ok], cfg)
-            st[ok] = np.where(rough, 2, 1)
-        state[k:k + sl.shape[0]] = st
-    st = _stencil(cfg.rough_area_radius_m, s, cell_slack=False)
-    c = np.round(centres / s).astype(np.int64) - lo
-    gi, gj = c[:, 0:1] + st[None, :, 0], c[:, 1:2] + st[None, :, 1]
-    q = gi * width + gj
-    pos = np.minimum(np.searchsorted(keys, q), keys.shape[0] - 1)
-    v = np.where((gj >= 0) & (gj < width) & (keys[pos] == q), state[pos], 0)
+            state[k:k + chunk][ok] = np.where(rough, 2, 1)
+    v = state[inverse.reshape(nodes.shape[:2])]
     tested = np.count_nonzero(v > 0, axis=1)
     return (np.count_nonzero(v == 2, axis=1) / np.maximum(tested, 1)).astype(np.float32)
 
@@ -877,7 +857,7 @@ def _evaluate_chunk(ev: CandidateEvaluation, idx: np.ndarray, all_centres: np.nd
     # Step 3h: rough ground round the site (probe discs on a fixed lattice, so that a re-test
     # of one site sees the probes the search that found it saw). Last: the costliest per site.
     if alive.size and cfg.rough_area_radius_m > 0:
-        frac = _rough_fraction(fine, cnt, cent, _probe_lattice(centres[alive], cfg), centres[alive], cfg)
+        frac = _rough_fraction(fine, cnt, cent, centres[alive], cfg)
         ev.rough_area_fraction[idx[alive]] = frac
         alive = reject(alive, frac > cfg.rough_area_max_fraction, "rough_area")
     tick("rough_area")
