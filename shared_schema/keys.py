@@ -35,6 +35,8 @@ MAPPING_HAZARDS = Topic("mapping/hazards", m.Hazard)
 FLIGHT_STATE = Topic("flight/state", m.FlightState)
 FLIGHT_TELEMETRY = Topic("flight/telemetry", m.Telemetry)
 FLIGHT_TRACK_REQUEST = Topic("flight/track_request", m.TrackRequest)
+FLIGHT_GROUND_LOCK_REQUEST = Topic("flight/ground_lock_request", m.GroundLockRequest)
+VISION_GROUND_LOCK = Topic("vision/ground_lock", m.GroundLock)
 SIM_TRUTH = Topic("sim/truth", m.SimTruth)
 SIM_TOUCHDOWN = Topic("sim/touchdown", m.SimTouchdown)
 SIM_WALKER = Topic("sim/walker", m.SimWalker)  # to the simulator: send a person walking
@@ -42,7 +44,7 @@ SIM_WALKER = Topic("sim/walker", m.SimWalker)  # to the simulator: send a person
 TOPICS: tuple[Topic, ...] = (
     CAMERA_IMAGE, LIDAR_POINTS, IMU, VISION_MASK, VISION_CANDIDATES, VISION_TRACK, VISION_PREVIEW,
     MAPPING_ODOMETRY, MAPPING_MAP, MAPPING_SITES, MAPPING_HAZARDS, FLIGHT_STATE, FLIGHT_TELEMETRY,
-    FLIGHT_TRACK_REQUEST, SIM_TRUTH, SIM_TOUCHDOWN, SIM_WALKER,
+    FLIGHT_TRACK_REQUEST, FLIGHT_GROUND_LOCK_REQUEST, VISION_GROUND_LOCK, SIM_TRUTH, SIM_TOUCHDOWN, SIM_WALKER,
 )
 
 

@@ -253,6 +253,46 @@ class TrackRequest(Message):
     stop: bool = False
 
 
+GROUND_LOCK_STATES = ("LOCKED", "LOST")
+
+
+@message("ground_lock_request")
+class GroundLockRequest(Message):
+    """Ask vision for the ground lock (`vision/ground_lock`) from its next frame on; stop=True ends it."""
+
+    stamp_ns: int
+    request_id: int
+    source: Annotated[str, OneOf("flight", "gcs", "test")]
+    stop: bool = False
+
+
+@message("ground_lock")
+class GroundLock(Message):
+    """Where the camera is over level ground since the lock's anchor frame, from the images alone
+    (services/vision/ground_lock.py). LOCKED: offset_h is (camera - the anchor frame's nadir
+    point) in map x/y over the camera's height above the ground at this frame's capture (multiply
+    by that height for metres); scale: the anchor's height over this frame's. A new anchor_seq
+    starts a new chain (the old one broke). LOST: this frame did not register (`why`)."""
+
+    stamp_ns: int  # capture time of the frame
+    seq: int
+    request_id: int
+    state: Annotated[str, OneOf(*GROUND_LOCK_STATES)]
+    anchor_seq: int
+    anchor_stamp_ns: int | None
+    offset_h: Annotated[np.ndarray, Arr(F8, (2,))] | None
+    scale: float | None
+    inliers: int
+    keyframes: int
+    why: str = ""
+
+    def validate(self) -> None:
+        _now_ok(self.stamp_ns)
+        if self.state == "LOCKED" and (self.offset_h is None or self.scale is None or self.anchor_stamp_ns is None
+                                       or not (np.isfinite(self.scale) and self.scale > 0)):
+            raise SchemaError("ground_lock: LOCKED needs offset_h, a positive finite scale and anchor_stamp_ns")
+
+
 # ---- mapping --------------------------------------------------------------------------------
 
 
@@ -359,6 +399,8 @@ class FlightState(Message):
     target_m: Annotated[np.ndarray, Arr(F8, (3,))] | None
     awaiting_approval: bool = False
     target_class_id: int | None = None  # terrain class of the target site (FINAL, SELECT)
+    # FINAL: the ground lock's correction of the autopilot's estimate (map x/y, m; None: no lock)
+    lock_correction_m: Annotated[np.ndarray, Arr(F8, (2,))] | None = None
 
 
 @message("telemetry")
@@ -377,6 +419,9 @@ class Telemetry(Message):
     latitude_deg: Annotated[float, NonFinite]
     longitude_deg: Annotated[float, NonFinite]
     altitude_amsl_m: Annotated[float, NonFinite]
+    # when quat_xyzw was received (its own stream; stamp_ns is the position's); None: stamp_ns.
+    # Vision rectifies the ground lock's images with it: 50 ms off is 0.5 deg in a gusty descent
+    attitude_stamp_ns: int | None = None
 
 
 # ---- ground station and health ---------------------------------------------------------------

@@ -132,6 +132,7 @@ class TrialResult:
     drops: dict[str, dict[str, int]]
     rates_hz: dict[str, dict[str, float]]  # per service, from its last health message
     out_dir: str
+    ground_lock: dict[str, dict[str, int]] = field(default_factory=dict)  # its counters (vision, flight)
 
     def summary(self) -> str:
         if self.outcome != "landed" or self.dist_to_chosen_m is None:
@@ -232,11 +233,14 @@ def _save_trace(path: Path, w: _Watch) -> None:
     odo_t, odo_p = series(w.odometry)
     tel_t, tel_p = series(w.telemetry)
     phases = [(s.stamp_ns, s.phase) for _, s in w.states]
+    lock = [(s.stamp_ns, s.lock_correction_m) for _, s in w.states if getattr(s, "lock_correction_m", None) is not None]
     keep = [i for i, (_, p) in enumerate(phases) if i == 0 or p != phases[i - 1][1]]
     np.savez_compressed(path, truth_t=np.asarray(w.truth_stamps, np.int64), truth_p=np.asarray(w.truth, float).reshape(-1, 3),
                         odo_t=odo_t, odo_p=odo_p, tel_t=tel_t, tel_p=tel_p,
                         phase_t=np.array([phases[i][0] for i in keep], np.int64),
-                        phase=np.array([phases[i][1] for i in keep]))
+                        phase=np.array([phases[i][1] for i in keep]),
+                        lock_t=np.array([t for t, _ in lock], np.int64),
+                        lock_corr=np.array([c for _, c in lock], float).reshape(-1, 2))
 
 
 def _sub(session, key: str, cls, fn):
@@ -504,7 +508,9 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
         dist_to_area_centre_m=None if centre is None else float(np.hypot(td_xy[0] - centre[0], td_xy[1] - centre[1])),
         area_centre_world=None if centre is None else [round(centre[0], 3), round(centre[1], 3)], intrusion=intrusion,
         any_safe_site_exists=bool(safemap.safe.any()), aborts=aborts, duration_s=round(duration, 1), drops=drops,
-        rates_hz={k: {t: round(v, 2) for t, v in h.rates_hz.items()} for k, h in health.items()}, out_dir=str(out))
+        rates_hz={k: {t: round(v, 2) for t, v in h.rates_hz.items()} for k, h in health.items()}, out_dir=str(out),
+        ground_lock={k: {c: n for c, n in h.counters.items() if c.startswith("ground_lock")}
+                     for k, h in health.items() if k in ("vision", "flight")})
 
 
 def _picture(out: Path, opts: TrialOptions, w: _Watch, res: TrialResult, px_per_m: float = 4.0, half_m: float = 60.0) -> None:

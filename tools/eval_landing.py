@@ -69,6 +69,12 @@ def report(results: list[dict]) -> str:
     own = np.array([r["dist_to_chosen_less_gnss_drift_m"] for r in landed
                     if r.get("dist_to_chosen_less_gnss_drift_m") is not None])
     walk = np.array([float(np.hypot(*r["gnss_drift_m"])) for r in landed if r.get("gnss_drift_m") is not None])
+    locked = [r for r in landed if (r.get("ground_lock") or {}).get("flight", {}).get("ground_lock_used", 0) > 0]
+    if landed:
+        used = [r["ground_lock"]["flight"]["ground_lock_used"] for r in locked]
+        lines.append(f"ground lock used in {len(locked)} of {len(landed)} landings"
+                     + (f" ({np.mean(used):.0f} frames each on average); with it FINAL corrects the walk, so the "
+                        "next line's walk taken out over-corrects" if locked else ""))
     if own.size:
         lines.append(f"same with the autopilot's GNSS walk over the landing taken out (the system's own error): "
                      f"mean {own.mean():.3f} m, variance {own.var():.4f} m^2, max {own.max():.3f} m; "

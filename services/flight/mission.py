@@ -28,8 +28,11 @@ battery low -> land at the best known site now (or in place), and if that site f
 usable one or home (no new search); operator commands
 (``shared_schema.messages.COMMANDS``). Every phase has a timeout in the config.
 
-A Land command is a handover: the autopilot finishes the touchdown (PX4 land mode), the
-mission watches telemetry for ``landed``.
+Below ``land_handover_height_m`` FINAL is committed (no abort): by default the mission keeps
+steering onto the site under offboard until the autopilot's land detector reports ``landed``
+(``touchdown = "offboard"``); a Land command (``touchdown = "autopilot"``, the fallbacks, a landing
+in place) hands the touchdown to the autopilot (PX4 land mode), and the mission watches
+telemetry for ``landed``.
 """
 
 from __future__ import annotations
@@ -61,6 +64,7 @@ SEARCH_PATTERNS = ("expanding_square", "lawnmower")
 MAPPING_LOST_ACTIONS = ("land", "return")
 GCS_LOST_ACTIONS = ("continue", "return")
 FINAL_POSITIONS = ("held_offset", "lio")
+TOUCHDOWNS = ("offboard", "autopilot")
 HAZARD_KINDS = ("person", "vehicle", "obstacle")
 CUT_BY_EDGE = "is cut by the image edge"  # _span: a candidate box touching the image border
 
@@ -166,7 +170,29 @@ class MissionConfig:
     descent_slow_m_s: float = 0.3
     descent_fast_height_m: float = 8.0  # full speed above, slow below descent_slow_height_m
     descent_slow_height_m: float = 2.5
-    land_handover_height_m: float = 0.8  # below: Land (the autopilot touches down)
+    land_handover_height_m: float = 0.8  # below: committed to touch down (no abort), as `touchdown` says
+    # How the last land_handover_height_m are flown. "offboard": offboard position setpoints on
+    # the site (the autopilot's own position loop holds it; velocity setpoints on the mission's
+    # 10 Hz loop let a 1 m/s gust push the vehicle 0.25 m in those 2 s, closed loop), the height
+    # target touchdown_lead_s x descent_slow_m_s below the vehicle, until the autopilot reports
+    # landed (its land detector); Land after touchdown_timeout_s. "autopilot": Land at the
+    # handover height (PX4 land mode holds where it was handed over: in session 14's evaluation
+    # 2-8 cm off the site, and it moved 6 cm more in the 2.5 s land)
+    touchdown: str = "offboard"
+    touchdown_lead_s: float = 1.0
+    touchdown_timeout_s: float = 10.0
+    # The ground lock (vision/ground_lock): once over the site in FINAL and below this height,
+    # vision measures the camera's motion over the ground from the images, and FINAL flies on the
+    # autopilot's estimate corrected by it (the estimate walks like GNSS; over a featureless pad
+    # nothing else sees it). 0: off. The correction is refused (and the lock dropped) beyond
+    # ground_lock_max_correction_m; frames from below ground_lock_min_height_m are not used.
+    ground_lock_max_height_m: float = 10.0
+    ground_lock_min_height_m: float = 0.3
+    ground_lock_max_correction_m: float = 1.0
+    ground_lock_height_tolerance: float = 0.3  # the lock's height vs the estimate's, as a fraction
+    # a chain's first frames set its zero: their mean, not the anchor frame alone (whose attitude
+    # error, 0.3 deg at 10 m, would offset the whole chain by 5 cm); the walk in this time is not seen
+    ground_lock_settle_s: float = 1.0
     site_match_radius_m: float = 1.0
     # no abort on a falling score: the score (eq. 5) is a product of three floored reciprocals
     # and on safe ground moves 2-3x as the map refines (closed loop: 3.8e5 -> 1.8e5 on a pad);
@@ -257,7 +283,7 @@ class MissionConfig:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if isinstance(v, bool) or f.name in ("search_pattern", "mapping_lost_action", "camera_R_bodyxy_camxy",
-                                                 "final_position", "gcs_lost_action"):
+                                                 "final_position", "gcs_lost_action", "touchdown"):
                 continue
             if not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise MissionConfigError(f"mission.{f.name}: {v!r} is not a finite number")
@@ -265,6 +291,8 @@ class MissionConfig:
                 raise MissionConfigError(f"mission.{f.name}: {v!r} must not be negative")
         if self.final_position not in FINAL_POSITIONS:
             raise MissionConfigError(f"mission.final_position: {self.final_position!r} not in {FINAL_POSITIONS}")
+        if self.touchdown not in TOUCHDOWNS:
+            raise MissionConfigError(f"mission.touchdown: {self.touchdown!r} not in {TOUCHDOWNS}")
         if self.search_pattern not in SEARCH_PATTERNS:
             raise MissionConfigError(f"mission.search_pattern: {self.search_pattern!r} not in {SEARCH_PATTERNS}")
         if self.mapping_lost_action not in MAPPING_LOST_ACTIONS:
@@ -359,6 +387,7 @@ class Telemetry:
     in_air: bool
     landed: bool
     battery: float | None = None
+    captured_s: float | None = None  # mission-clock time the position is of (None: now_s)
 
 
 @dataclass(frozen=True)
@@ -481,9 +510,25 @@ class LinkRestored:
     now_s: float
 
 
+@dataclass(frozen=True)
+class GroundLock:
+    """vision/ground_lock: state "LOCKED" or "LOST"; offset_h (2,): (camera - the anchor frame's
+    nadir point) in map x/y over the camera's height; scale: anchor height over height now;
+    captured_s / anchor_captured_s: mission-clock capture times of the frame and the anchor."""
+
+    now_s: float
+    request_id: int
+    state: str
+    anchor_seq: int
+    offset_h: np.ndarray | None
+    scale: float | None
+    captured_s: float | None = None
+    anchor_captured_s: float | None = None
+
+
 Event = Union[
     Tick, Telemetry, Odometry, Candidates, Track, LandingSites, Hazard, ServiceAlive, OperatorCommand,
-    LinkLost, LinkRestored,
+    LinkLost, LinkRestored, GroundLock,
 ]
 
 
@@ -555,6 +600,16 @@ class StopTrack:
 
 
 @dataclass(frozen=True)
+class StartGroundLock:
+    request_id: int
+
+
+@dataclass(frozen=True)
+class StopGroundLock:
+    request_id: int
+
+
+@dataclass(frozen=True)
 class PhaseChanged:
     old: str
     new: str
@@ -572,7 +627,7 @@ class Notice:
 
 Command = Union[
     Arm, Takeoff, VelocitySetpoint, PositionSetpoint, Hold, Land, ReturnToLaunch, Disarm, RequestTrack,
-    StopTrack, PhaseChanged, Notice,
+    StopTrack, StartGroundLock, StopGroundLock, PhaseChanged, Notice,
 ]
 VEHICLE_COMMANDS = (Arm, Takeoff, VelocitySetpoint, PositionSetpoint, Hold, Land, ReturnToLaunch, Disarm)
 
@@ -593,6 +648,7 @@ class MissionState:
     hold_kind: str | None
     rejected_inputs: dict[str, int]
     target_class_id: int | None = None
+    lock_correction_m: np.ndarray | None = None  # FINAL: the ground lock's correction (map x/y)
 
 
 # --------------------------------------------------------------------------------------------
@@ -739,7 +795,21 @@ class Mission:
         self._transit_h = self.cfg.search_alt_m  # FINAL transit height above home, set on entry
         self._frame_shift_noticed = False
         self._site_misses = 0
-        self._handover = False
+        self._handover = False  # below the handover height: committed to touch down
+        self._lock_id = 0  # ground lock: request id; active; its anchor; the correction it gives
+        self._lock_active = False
+        self._lock_anchor_seq: int | None = None
+        self._lock_anchor_xy = np.zeros(2)
+        self._lock_anchor_h = math.nan
+        self._lock_corr = np.zeros(2)
+        self._lock_carried = np.zeros(2)  # the correction when the chain began
+        self._lock_settle: list[np.ndarray] = []  # a chain's first raw corrections
+        self._lock_bias: np.ndarray | None = None  # their mean: the chain's zero
+        self._lock_t0 = 0.0
+        self._lock_refused = False
+        self.lock_counts: dict[str, int] = {}
+        self._handover_since = 0.0
+        self._landing_sent = False  # Land sent: the autopilot touches down
         self._final_blind = False
         self._odom_bad_since: float | None = None
 
@@ -768,6 +838,8 @@ class Mission:
             link_ok=self.link_ok,
             hold_kind=self._hold_kind if self.phase == HOLD else None,
             rejected_inputs=dict(self.rejected_inputs),
+            lock_correction_m=self._lock_corr.copy() if self.phase == FINAL and self._lock_anchor_seq is not None
+            else None,
         )
 
     def handle(self, event: Event) -> list[Command]:
@@ -825,6 +897,8 @@ class Mission:
                 self._enter_hold(f"{missing}_lost", resume=resume, reason=f"{reason}; but {missing} is gone")
                 return
         old = self.phase
+        if old == FINAL and new != FINAL:
+            self._stop_ground_lock()
         self.previous_phase, self.phase, self.reason = old, new, reason
         self._phase_since = self.now_s
         logger.info("mission: %s -> %s (%s)", old, new, reason)
@@ -870,13 +944,96 @@ class Mission:
 
     def _final_pos(self) -> np.ndarray:
         """Position (3,) in the map (LIO) frame now: the autopilot's estimate, which is frequent
-        and fresh, moved by the LIO-minus-autopilot offset (see MissionConfig.final_position)."""
+        and fresh, moved by the LIO-minus-autopilot offset (see MissionConfig.final_position),
+        and in FINAL by the ground lock's correction of its walk."""
         off = self._lio_offset()
         if off is None:
-            return self._odom.position_map
-        if self.cfg.final_position == "lio" or self._final_offset is None:
-            return self._pos() + off
-        return self._pos() + self._final_offset
+            p = self._odom.position_map
+        elif self.cfg.final_position == "lio" or self._final_offset is None:
+            p = self._pos() + off
+        else:
+            p = self._pos() + self._final_offset
+        if self.phase == FINAL and self._lock_corr.any():
+            p = p + np.array([self._lock_corr[0], self._lock_corr[1], 0.0])
+        return p
+
+    def _est_at(self, t_s: float) -> np.ndarray:
+        """FINAL's position (3,) at mission time t_s without the ground lock's correction."""
+        off = self._final_offset if self.cfg.final_position != "lio" else None
+        if off is None:
+            off = self._lio_offset()
+        return self._pos_at(t_s) + (off if off is not None else 0.0)
+
+    def _lock_count(self, what: str) -> None:
+        self.lock_counts[what] = self.lock_counts.get(what, 0) + 1
+
+    def _start_ground_lock(self) -> None:
+        self._lock_id += 1
+        self._lock_active, self._lock_anchor_seq = True, None
+        self._emit(StartGroundLock(self._lock_id))
+
+    def _stop_ground_lock(self) -> None:
+        if self._lock_active:
+            self._lock_active = False
+            self._emit(StopGroundLock(self._lock_id))
+
+    def _on_ground_lock(self, ev: GroundLock) -> None:
+        c = self.cfg
+        if self.phase != FINAL or not self._lock_active or ev.request_id != self._lock_id or self._site is None:
+            return
+        if ev.state != "LOCKED" or ev.offset_h is None or ev.scale is None:
+            self._lock_count("lost")
+            return
+        off = _vec(ev.offset_h, 2, "ground_lock.offset_h")
+        if not (math.isfinite(ev.scale) and ev.scale > 0):
+            raise MissionInputError(f"ground_lock.scale: {ev.scale}")
+        site_z = float(self._site.position[2])
+        t = ev.captured_s if ev.captured_s is not None else ev.now_s
+        if ev.anchor_seq != self._lock_anchor_seq:  # a new chain: where its anchor frame was taken
+            t_a = ev.anchor_captured_s if ev.anchor_captured_s is not None else t
+            if not self._pos_hist or t_a < self._pos_hist[0][0]:
+                self._lock_count("anchor_too_old")
+                self._stop_ground_lock()
+                self._start_ground_lock()  # anchor anew on a frame the history still covers
+                return
+            pa = self._est_at(t_a)
+            h_a = float(pa[2]) - site_z
+            if not h_a > c.ground_lock_min_height_m:
+                self._lock_count("anchor_too_low")
+                return
+            self._lock_anchor_seq = ev.anchor_seq
+            self._lock_anchor_xy = pa[:2]
+            self._lock_anchor_h = h_a
+            self._lock_carried = self._lock_corr.copy()  # a new chain carries the correction so far
+            self._lock_settle, self._lock_bias, self._lock_t0 = [], None, t_a
+        h = self._lock_anchor_h / ev.scale  # the anchor's height through the images' scale
+        if h < c.ground_lock_min_height_m:
+            self._lock_count("too_low")
+            return
+        pe = self._est_at(t)
+        h_est = float(pe[2]) - site_z
+        if abs(h - h_est) > c.ground_lock_height_tolerance * max(h_est, 1.0):
+            self._lock_count("height_mismatch")
+            return
+        raw = self._lock_anchor_xy + off * h - pe[:2]  # the estimate's walk since the anchor, as seen
+        if self._lock_bias is None:
+            self._lock_settle.append(raw)
+            if t - self._lock_t0 < c.ground_lock_settle_s:
+                self._lock_count("settling")
+                return
+            self._lock_bias = np.mean(self._lock_settle, axis=0)
+        corr = self._lock_carried + raw - self._lock_bias
+        n = float(np.linalg.norm(corr))
+        if n > c.ground_lock_max_correction_m:
+            self._lock_count("correction_too_large")
+            self._notice("warning", f"ground lock would move FINAL's position {n:.2f} m: dropped, "
+                                    "flying on the estimate")
+            self._lock_corr = np.zeros(2)
+            self._stop_ground_lock()
+            self._lock_refused = True  # for this FINAL
+            return
+        self._lock_count("used")
+        self._lock_corr = corr
 
     def _check_final_offset(self) -> None:
         """FINAL, "held_offset": hold the LIO-minus-autopilot offset from the first one known
@@ -952,7 +1109,10 @@ class Mission:
             batt = None
         ev = dataclasses.replace(ev, position_map=pos, velocity_map=vel, battery=batt)
         self._tel = ev
-        self._pos_hist.append((ev.now_s, pos))
+        t = ev.captured_s if ev.captured_s is not None and ev.captured_s <= ev.now_s else ev.now_s
+        if self._pos_hist and t < self._pos_hist[-1][0]:
+            t = self._pos_hist[-1][0]  # kept in time order (bisect)
+        self._pos_hist.append((t, pos))
         if self._home_z is None:
             # home ground: where it sits at start; airborne at start: the map origin is the ground
             self._home_z = float(pos[2]) if (ev.landed or not ev.in_air) else 0.0
@@ -1495,14 +1655,16 @@ class Mission:
         if resumed:
             if self._final_blind:
                 self._emit(Land())
-            self._handover = False
+            self._handover = self._landing_sent = False
             self._odom_bad_since = None
             return
         if site == "keep":
             site = self._site
         self._site = site
         self._final_blind = site is None
-        self._handover = False
+        self._handover = self._landing_sent = False
+        self._lock_corr = np.zeros(2)  # a new site is mapped in the frame of now
+        self._lock_refused = False
         self._site_misses = 0
         self._odom_bad_since = None
         if site is None:
@@ -1797,9 +1959,21 @@ class Mission:
 
     def _step_final(self) -> None:
         c = self.cfg
-        if self._final_blind or self._handover:
+        if self._final_blind or (self._handover and self._landing_sent):
             return  # the autopilot is landing; telemetry tells when it is down
+        if self._handover and self.now_s - self._handover_since > c.touchdown_timeout_s:
+            self._landing_sent = True
+            self._notice("warning", f"no touchdown {c.touchdown_timeout_s:.0f} s after the handover height: "
+                                    "handing the landing to the autopilot")
+            self._emit(Land())
+            return
         if not self._odom_ok():
+            if self._handover:  # cannot steer without odometry this low: the autopilot lands where it is
+                self._landing_sent = True
+                self._notice("warning", "odometry stale or degenerate below the handover height: "
+                                        "handing the landing to the autopilot")
+                self._emit(Land())
+                return
             if self._odom_bad_since is None:
                 self._odom_bad_since = self.now_s
                 self._notice("warning", "odometry stale or degenerate in FINAL: holding")
@@ -1825,16 +1999,34 @@ class Mission:
             self._velocity(np.array([v_xy[0], v_xy[1], vz]), self._site.yaw_rad)
             return
         self._final_near = True
+        if not self._lock_active and not self._lock_refused and 0 < h <= c.ground_lock_max_height_m:
+            self._start_ground_lock()
+        if self._handover:  # touchdown under offboard: on the site until the land detector
+            self._touchdown_setpoint(p)
+            return
         if dist <= final_xy_tolerance_m(h, c):
             if h <= c.land_handover_height_m:
-                self._handover = True
-                self._notice("info", f"handing touchdown to the autopilot at {h:.2f} m, {dist:.2f} m off")
-                self._emit(Land())
+                self._handover, self._handover_since = True, self.now_s
+                if c.touchdown == "autopilot":
+                    self._landing_sent = True
+                    self._notice("info", f"handing touchdown to the autopilot at {h:.2f} m, {dist:.2f} m off")
+                    self._emit(Land())
+                    return
+                self._notice("info", f"touching down under offboard from {h:.2f} m, {dist:.2f} m off")
+                self._touchdown_setpoint(p)
                 return
             vz = -descent_speed_m_s(h, c)
         else:
             vz = 0.0
         self._velocity(np.array([v_xy[0], v_xy[1], vz]), self._site.yaw_rad)
+
+    def _touchdown_setpoint(self, p_final: np.ndarray) -> None:
+        """A position setpoint (autopilot frame) on the site, its height a lead below the vehicle."""
+        c = self.cfg
+        ap = self._pos()
+        xy = np.asarray(self._site.position[:2], float) - (p_final[:2] - ap[:2])  # the site as the autopilot sees it
+        z = float(ap[2]) - c.descent_slow_m_s * c.touchdown_lead_s
+        self._emit(PositionSetpoint(np.array([xy[0], xy[1], z]), yaw_rad=self._site.yaw_rad))
 
     def _step_hold(self) -> None:
         # the autopilot holds (Hold sent on entry); a hold for a link that came back ends once
@@ -1871,6 +2063,7 @@ Mission._HANDLERS = {
     OperatorCommand: Mission._on_operator,
     LinkLost: Mission._on_link_lost,
     LinkRestored: Mission._on_link_restored,
+    GroundLock: Mission._on_ground_lock,
 }
 Mission._ENTER = {
     TAKEOFF: Mission._enter_takeoff,

@@ -26,6 +26,7 @@ from pydantic import Field, model_validator
 from services.runtime import Bus, Fifo, LivelinessWatcher, Service, ServiceConfig
 from shared_schema import messages as msg
 from shared_schema.keys import (
+    FLIGHT_GROUND_LOCK_REQUEST,
     FLIGHT_STATE,
     FLIGHT_TELEMETRY,
     FLIGHT_TRACK_REQUEST,
@@ -33,6 +34,7 @@ from shared_schema.keys import (
     MAPPING_ODOMETRY,
     MAPPING_SITES,
     VISION_CANDIDATES,
+    VISION_GROUND_LOCK,
     VISION_TRACK,
 )
 
@@ -115,6 +117,7 @@ class FlightService(Service):
         self.events: Fifo = Fifo(maxlen=2000)
         bus.subscribe(VISION_CANDIDATES, lambda m: self.events.put(("candidates", m)))
         bus.subscribe(VISION_TRACK, lambda m: self.events.put(("track", m)))
+        bus.subscribe(VISION_GROUND_LOCK, lambda m: self.events.put(("ground_lock", m)))
         bus.subscribe(MAPPING_SITES, lambda m: self.events.put(("sites", m)))
         bus.subscribe(MAPPING_HAZARDS, lambda m: self.events.put(("hazard", m)))
         bus.subscribe(MAPPING_ODOMETRY, lambda m: self.events.put(("odometry", m)))
@@ -123,6 +126,8 @@ class FlightService(Service):
         self.pub_state = bus.publisher(FLIGHT_STATE)
         self.pub_tel = bus.publisher(FLIGHT_TELEMETRY)
         self.pub_track_req = bus.publisher(FLIGHT_TRACK_REQUEST)
+        self.pub_lock_req = bus.publisher(FLIGHT_GROUND_LOCK_REQUEST)
+        self._lock_counts: dict[str, int] = {}
         self.watcher = LivelinessWatcher(bus.session, self.keys,
                                          lambda s, up: self.events.put(("alive", (s, up))))
         # ground stations: the mission hears "gcs" alive while at least one holds its token
@@ -195,6 +200,11 @@ class FlightService(Service):
             ev = self._event(kind, payload, now)
             if ev is not None:
                 self._dispatch(self.mission.handle(ev))
+            if kind == "ground_lock":  # what the mission did with it, as health counters
+                for k, n in self.mission.lock_counts.items():
+                    if n > self._lock_counts.get(k, 0):
+                        self.stats.count(f"ground_lock_{k}", n - self._lock_counts.get(k, 0))
+                self._lock_counts = dict(self.mission.lock_counts)
         if now >= self._next_tick:
             self._dispatch(self.mission.handle(mi.Tick(now)))
             self._next_tick = now + 1.0 / self.config.tick_hz
@@ -208,7 +218,8 @@ class FlightService(Service):
                                            quat_xyzw=m.quat_xyzw, armed=m.armed, in_air=m.in_air,
                                            landed_state=m.landed_state, flight_mode=str(m.flight_mode),
                                            battery_remaining=m.battery_remaining, latitude_deg=m.latitude_deg,
-                                           longitude_deg=m.longitude_deg, altitude_amsl_m=m.altitude_amsl_m))
+                                           longitude_deg=m.longitude_deg, altitude_amsl_m=m.altitude_amsl_m,
+                                           attitude_stamp_ns=m.quat_stamp_ns))
             return to_mission_telemetry(m, now)
         if kind == "odometry":
             return mi.Odometry(now, np.asarray(m.position_m, float), _yaw_from_quat(m.quat_xyzw), m.degenerate,
@@ -224,6 +235,12 @@ class FlightService(Service):
                             m.request_id,
                             offset_map=None if m.ground_offset_map_m is None else np.asarray(m.ground_offset_map_m, float),
                             captured_s=_captured_s(m.stamp_ns, now))
+        if kind == "ground_lock":
+            return mi.GroundLock(now, m.request_id, m.state, m.anchor_seq,
+                                 None if m.offset_h is None else np.asarray(m.offset_h, float), m.scale,
+                                 captured_s=_captured_s(m.stamp_ns, now),
+                                 anchor_captured_s=None if m.anchor_stamp_ns is None
+                                 else _captured_s(m.anchor_stamp_ns, now, max_age_s=600.0))
         if kind == "sites":
             return to_mission_sites(m, now)
         if kind == "hazard":
@@ -258,6 +275,9 @@ class FlightService(Service):
             elif isinstance(c, mi.StopTrack):
                 self.pub_track_req.put(msg.TrackRequest(stamp_ns=time.time_ns(), request_id=c.request_id, source="flight",
                                                         candidates_seq=None, candidate_id=None, bbox_xywh=None, stop=True))
+            elif isinstance(c, (mi.StartGroundLock, mi.StopGroundLock)):
+                self.pub_lock_req.put(msg.GroundLockRequest(stamp_ns=time.time_ns(), request_id=c.request_id,
+                                                            source="flight", stop=isinstance(c, mi.StopGroundLock)))
             elif isinstance(c, mi.VEHICLE_COMMANDS):
                 self._submit(c)
 
@@ -268,7 +288,7 @@ class FlightService(Service):
             stamp_ns=time.time_ns(), phase=st.phase, previous_phase=st.previous_phase, reason=st.reason or "",
             phase_time_s=float(st.phase_time_s), mission_time_s=float(st.mission_time_s),
             target_m=None if target is None else np.asarray(target, float), awaiting_approval=bool(st.awaiting_approval),
-            target_class_id=None if target is None else st.target_class_id))
+            target_class_id=None if target is None else st.target_class_id, lock_correction_m=st.lock_correction_m))
 
     def health_state(self) -> str:
         return "ok" if self.vehicle is not None and self.vehicle.link_ok else "degraded"

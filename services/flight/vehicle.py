@@ -30,6 +30,7 @@ import dataclasses
 import logging
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import AsyncIterator, Awaitable, Callable
 
@@ -118,6 +119,7 @@ class VehicleTelemetry:
     altitude_amsl_m: float
     health_ok: bool
     link_ok: bool
+    quat_stamp_ns: int | None = None  # when the attitude arrived (it comes on its own stream)
 
 
 @dataclass(frozen=True)
@@ -166,6 +168,10 @@ class VehicleAdapter:
         self._pos_map = np.full(3, np.nan)
         self._vel_map = np.full(3, np.nan)
         self._quat_xyzw = np.array([0.0, 0.0, 0.0, 1.0])
+        self._quat_stamp_ns: int | None = None
+        # receipt minus the autopilot's own capture time (time_boot), recent samples: their
+        # minimum maps the autopilot's clock onto ours (the latency's floor)
+        self._quat_clock: deque[int] = deque(maxlen=60)
         self._yaw = math.nan
         self._armed = False
         self._in_air = False
@@ -296,6 +302,13 @@ class VehicleAdapter:
             self._count("telemetry_nonfinite")
             return
         self._quat_xyzw = qm
+        now = time.time_ns()
+        ts_us = int(getattr(q, "timestamp_us", 0) or 0)
+        if ts_us > 0:
+            self._quat_clock.append(now - ts_us * 1000)
+            self._quat_stamp_ns = ts_us * 1000 + min(self._quat_clock)
+        else:
+            self._quat_stamp_ns = now
         self._yaw = yaw_of_quat_xyzw(qm)
 
     def _on_armed(self, armed: bool) -> None:
@@ -378,6 +391,7 @@ class VehicleAdapter:
             altitude_amsl_m=alt,
             health_ok=self._health_ok,
             link_ok=self.link_ok,
+            quat_stamp_ns=self._quat_stamp_ns,
         )
 
     async def telemetry(self, rate_hz: float | None = None) -> AsyncIterator[VehicleTelemetry]:
@@ -652,9 +666,11 @@ async def execute(vehicle: VehicleAdapter, cmd) -> CommandResult | None:
 
 
 def to_mission_telemetry(tel: VehicleTelemetry, now_s: float):
-    """A ``VehicleTelemetry`` as the mission core's ``Telemetry`` event at ``now_s``."""
+    """A ``VehicleTelemetry`` as the mission core's ``Telemetry`` event at ``now_s``; its position
+    dated by when it arrived (the service polls at its own rate, up to a period later)."""
     from . import mission as m
 
     landed = tel.landed_state == "ON_GROUND" or (tel.landed_state == "UNKNOWN" and not tel.in_air)
+    age_s = min(max((time.time_ns() - tel.stamp_ns) / 1e9, 0.0), 1.0)
     return m.Telemetry(now_s, tel.position_map.copy(), tel.velocity_map.copy(), tel.yaw_rad, tel.armed,
-                       tel.in_air, landed, tel.battery_remaining)
+                       tel.in_air, landed, tel.battery_remaining, captured_s=now_s - age_s)

@@ -16,6 +16,7 @@ import bisect
 import threading
 from collections import deque
 
+import cv2
 import numpy as np
 
 from shared_schema.rotation import quat_xyzw_to_rot
@@ -53,6 +54,23 @@ class AttitudeHistory:
             if self._items and stamp_ns < self._items[-1][0]:
                 return  # out of order: keep the history sorted
             self._items.append((int(stamp_ns), R))
+
+    def interpolated(self, stamp_ns: int, max_gap_ns: int) -> np.ndarray | None:
+        """The attitude at stamp_ns between the two samples around it (both within max_gap_ns),
+        by constant rate from the earlier; else the nearest within max_gap_ns, else None.
+        Telemetry comes at ~10 Hz: in a gusty descent the body turns 0.5 deg in the 50 ms to the
+        nearest sample, 7 cm on the ground from 8 m."""
+        with self._lock:
+            items = list(self._items)
+        stamps = [t for t, _ in items]
+        i = bisect.bisect_left(stamps, stamp_ns)
+        if 0 < i < len(items):
+            (t0, R0), (t1, R1) = items[i - 1], items[i]
+            if stamp_ns - t0 <= max_gap_ns and t1 - stamp_ns <= max_gap_ns and t1 > t0:
+                rvec, _ = cv2.Rodrigues(R0.T @ R1)
+                step, _ = cv2.Rodrigues(rvec * ((stamp_ns - t0) / (t1 - t0)))
+                return R0 @ step
+        return self.at(stamp_ns, max_gap_ns)
 
     def at(self, stamp_ns: int, max_gap_ns: int) -> np.ndarray | None:
         with self._lock:

@@ -4,7 +4,9 @@ Per frame, always the newest one (older frames are dropped and counted, never qu
 1. segment it (Fast-SCNN on onnxruntime) unless tracking is on and segmentation is not due;
 2. publish `vision/mask` (zlib, lossless) and `vision/candidates` (connected landable regions);
 3. when a `flight/track_request` started tracking, run the tracker and publish `vision/track`;
-4. now and then publish `vision/preview`, a small JPEG with the overlay.
+4. when a `flight/ground_lock_request` started the ground lock (FINAL), register the frame
+   against its keyframe and publish `vision/ground_lock` (ground_lock.py), first, before 1-3;
+5. now and then publish `vision/preview`, a small JPEG with the overlay.
 """
 
 from __future__ import annotations
@@ -24,10 +26,12 @@ from services.runtime.calibration import load_calibration
 from shared_schema import messages as msg
 from shared_schema.classes import CLASSES, class_table_digest
 from shared_schema.keys import (
+    FLIGHT_GROUND_LOCK_REQUEST,
     FLIGHT_TELEMETRY,
     FLIGHT_TRACK_REQUEST,
     MAPPING_ODOMETRY,
     VISION_CANDIDATES,
+    VISION_GROUND_LOCK,
     VISION_MASK,
     VISION_PREVIEW,
     VISION_TRACK,
@@ -36,6 +40,7 @@ from shared_schema.keys import (
 from .camera import CameraConfig, Frame, ZenohCameraConfig, make_camera
 from .candidates import Candidate, extract_candidates
 from .ground import AttitudeHistory, ground_offset_map
+from .ground_lock import GroundLock, GroundLockSettings
 from .tracker import iou_xywh
 
 log = logging.getLogger(__name__)
@@ -76,6 +81,12 @@ class TrackerSettings(StrictModel):
     # segmented while tracking (segmentation.rate_hz_while_tracking, 2 Hz)
 
 
+class GroundLockConfig(StrictModel):
+    enabled: bool = True
+    # any GroundLockSettings field (features, min_inliers, rekey_scale, ...), checked at start
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
 class PreviewConfig(StrictModel):
     rate_hz: float = Field(2.0, ge=0.0, le=30.0)
     width: int = Field(320, ge=32, le=1920)
@@ -87,6 +98,8 @@ class VisionConfig(ServiceConfig):
     segmentation: SegmentationConfig = Field(default_factory=SegmentationConfig)
     tracker: TrackerSettings = Field(default_factory=TrackerSettings)
     preview: PreviewConfig = Field(default_factory=PreviewConfig)
+    # needs the calibration (below) and flight/telemetry's attitude
+    ground_lock: GroundLockConfig = Field(default_factory=GroundLockConfig)
     # telemetry or odometry older than this gives no altitude (areas then stay in pixels)
     altitude_max_age_s: float = Field(1.0, gt=0)
     # extrinsics (deploy/calibration/*.toml, T_body_camera): with them and flight/telemetry's
@@ -228,6 +241,16 @@ class VisionService(Service):
         self._reported_frame_drops = 0
         self.track_request: msg.TrackRequest | None = None
         self.last_track: msg.Track | None = None
+        gl = cfg.ground_lock
+        try:
+            self.lock_settings = GroundLockSettings(**gl.options)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"ground_lock.options: {e}") from None
+        self.lock_requests: Fifo[msg.GroundLockRequest] = Fifo(32)
+        bus.subscribe(FLIGHT_GROUND_LOCK_REQUEST, self.lock_requests.put)
+        self.pub_lock = bus.publisher(VISION_GROUND_LOCK)
+        self.lock_request: msg.GroundLockRequest | None = None
+        self.ground_lock: GroundLock | None = None
 
     def _make_tracker(self, tc: TrackerSettings):
         if not tc.enabled:
@@ -243,7 +266,7 @@ class VisionService(Service):
     def _on_telemetry(self, m: msg.Telemetry) -> None:  # bus callback: store only
         self.telemetry.put(m)
         try:
-            self.attitude.add(m.stamp_ns, m.quat_xyzw)
+            self.attitude.add(m.attitude_stamp_ns if m.attitude_stamp_ns is not None else m.stamp_ns, m.quat_xyzw)
         except ValueError as e:
             self.stats.drop("telemetry_bad_attitude", str(e))
 
@@ -275,6 +298,8 @@ class VisionService(Service):
         if frame is None:
             return
         self.stats.count("frames")
+        if self.lock_request is not None:
+            self._ground_lock(frame)
         tracking = self.tracker is not None and self.track_request is not None
         now = time.monotonic()
         seg_due = not tracking or (self.config.segmentation.rate_hz_while_tracking > 0 and
@@ -315,6 +340,16 @@ class VisionService(Service):
         return labels
 
     def _handle_requests(self) -> None:
+        for req in self.lock_requests.drain():
+            if req.stop:
+                if self.lock_request is not None:
+                    log.info("ground lock stopped by %s (request %d)", req.source, req.request_id)
+                self.lock_request = None
+            elif not self.config.ground_lock.enabled:
+                self.stats.drop("ground_lock_disabled", f"request {req.request_id} from {req.source}")
+            else:
+                log.info("ground lock request %d from %s", req.request_id, req.source)
+                self.lock_request, self.ground_lock = req, None  # anchored on the next frame
         for req in self.requests.drain():
             if req.stop:
                 log.info("tracking stopped by %s (request %d)", req.source, req.request_id)
@@ -370,6 +405,27 @@ class VisionService(Service):
         self.stats.count("tracks")
         if res.reacquired:
             log.info("target re-acquired (candidate %s)", res.candidate_id)
+
+    def _ground_lock(self, frame: Frame) -> None:
+        req = self.lock_request
+        info = frame.info
+        gl = self.ground_lock
+        if gl is None or gl.size != (info.width, info.height):
+            gl = self.ground_lock = GroundLock(info.K, (info.width, info.height), info.dist, self.lock_settings)
+        R_map_body = None
+        if self.R_body_camera is None:
+            res = gl.lost("no_calibration")
+        else:
+            R_map_body = self.attitude.interpolated(frame.stamp_ns, int(self.config.attitude_max_gap_s * 1e9))
+            res = gl.lost("no_attitude") if R_map_body is None else \
+                gl.update(frame.image_rgb, R_map_body @ self.R_body_camera, frame.stamp_ns)
+        self.stats.count("ground_lock_" + res.state.lower())
+        if res.state != "LOCKED":
+            self.stats.count(f"ground_lock_lost_{res.why}")
+        self.pub_lock.put(msg.GroundLock(
+            stamp_ns=frame.stamp_ns, seq=frame.seq, request_id=req.request_id, state=res.state,
+            anchor_seq=res.anchor_seq, anchor_stamp_ns=res.anchor_stamp_ns, offset_h=res.offset_h,
+            scale=res.scale, inliers=res.inliers, keyframes=res.keyframes, why=res.why))
 
     def _preview(self, frame: Frame, labels: np.ndarray) -> None:
         pc = self.config.preview

@@ -120,6 +120,10 @@ def _generic(draw, cls):
     if cls is m.Hazard:
         kwargs["radius_m"] = draw(st.floats(0.0, 100.0))
         kwargs["n_points"] = draw(st.integers(0, 2**31))
+    if cls is m.GroundLock and kwargs["state"] == "LOCKED":
+        kwargs["offset_h"] = np.array(draw(st.lists(st.floats(-10, 10), min_size=2, max_size=2)))
+        kwargs["scale"] = draw(st.floats(0.01, 100.0))
+        kwargs["anchor_stamp_ns"] = draw(st.integers(0, 2**62))
     obj = cls(**kwargs)
     if hasattr(obj, "validate"):
         try:

@@ -6,8 +6,8 @@ ground the simulator's truth calls safe, close to the site the mission chose.
 
 About one to two minutes on the 2-core CI machine. The touchdown goal of the 30-trial
 evaluation (0.05 m) is in BENCHMARKS.md; this test holds the physical envelope of a landing
-that did not go wrong: on safe ground, within the site margin (0.2 m) of the chosen site once
-the simulated GNSS walk over the landing is taken out, gently.
+that did not go wrong: on safe ground, within the site margin (0.2 m) of the chosen site with
+the simulated GNSS walk over the landing corrected by the ground lock, gently.
 """
 
 from __future__ import annotations
@@ -34,14 +34,15 @@ def test_short_closed_loop_lands_on_safe_ground(tmp_path):
     assert phases[-1] in ("LANDED", "DISARMED"), detail
     assert res.touchdown_safe is True, f"touched down on unsafe ground ({res.touchdown_reason}): {detail}"
     # The simulated autopilot's GNSS walks 0.02 m/sqrt(s) per axis (0.1 m over a 25 s landing,
-    # 0.3 m in one CI run): the touchdown moves with it and nothing here can see it over a
-    # featureless pad. The system's own error (that walk taken out) must be within the site's
-    # margin (0.2 m: the footprint stays inside the disc the search checked); the raw distance
-    # within that plus the walk measured.
+    # 0.3 m in one CI run). The ground lock (vision's registration of the ground under the
+    # camera) measures that walk in FINAL and the mission flies on the estimate corrected by it:
+    # it must have been used, and the touchdown must be within the site's margin (0.2 m: the
+    # footprint stays inside the disc the search checked) of the chosen site, walk included.
     assert res.dist_to_chosen_m is not None and res.gnss_drift_m is not None, detail
-    own = res.dist_to_chosen_less_gnss_drift_m
-    assert own <= 0.2, f"{own:.3f} m from the chosen site with the GNSS walk {res.gnss_drift_m} taken out: {detail}"
-    assert res.dist_to_chosen_m <= 0.2 + float(np.hypot(*res.gnss_drift_m)), detail
+    used = res.ground_lock.get("flight", {}).get("ground_lock_used", 0)
+    assert used >= 30, f"the ground lock was used on {used} frames ({res.ground_lock}): {detail}"
+    assert res.dist_to_chosen_m <= 0.2, f"{res.dist_to_chosen_m:.3f} m from the chosen site (the GNSS walked " \
+                                        f"{float(np.hypot(*res.gnss_drift_m)):.3f} m): {detail}"
     assert abs(res.touchdown_vertical_speed_mps) <= 1.0, f"hard touchdown: {detail}"
     assert res.touchdown_tilt_deg <= 10.0, f"tilted touchdown: {detail}"
     assert (tmp_path / "trial" / "result.json").exists() and (tmp_path / "trial" / "topdown.png").exists()

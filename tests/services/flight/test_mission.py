@@ -568,8 +568,9 @@ def test_approach_on_late_tilt_free_tracks_flies_to_the_ground_point():
 
 
 def test_final_flies_on_telemetry_corrected_by_late_sparse_odometry():
-    # Odometry at 2 Hz, 0.4 s late, in a LIO frame 3 m off the autopilot's: FINAL still hands over
-    # within land_xy_tolerance_m of the site in the LIO frame, and never descends low while off.
+    # Odometry at 2 Hz, 0.4 s late, in a LIO frame 3 m off the autopilot's: FINAL still commits to
+    # the touchdown within land_xy_tolerance_m of the site in the LIO frame, and never descends low
+    # while off.
     r = Scenario(odom_offset=(3.0, -2.0, 0.0))
     r.to_phase(M.FINAL)
     r.odom = False
@@ -585,7 +586,7 @@ def test_final_flies_on_telemetry_corrected_by_late_sparse_odometry():
 
     r.periodic.insert(0, late_odom)
     shifted = False
-    while r.phase == M.FINAL and not r.of(M.Land):
+    while r.phase == M.FINAL and not r.mission._handover:
         out = r.tick()
         target = r.mission._site.position
         lio = r.vehicle.pos + r.odom_offset
@@ -624,7 +625,7 @@ def test_final_frame_modes_when_the_lio_frame_drifts_in_final(mode):
     while r.phase == M.FINAL and r.t < t0 + 200:
         r.odom_offset = np.array([3.0 + 0.05 * (r.t - t0), -2.0, 0.0])
         r.tick()
-    assert r.of(M.Land), r.mission.reason
+    assert r.phase in (M.LANDED, M.DISARMED), r.mission.reason
     drift = 0.05 * (r.t - t0)
     off_world = float(np.linalg.norm(r.vehicle.pos[:2] - r.target))
     if mode == "held_offset":
@@ -645,7 +646,7 @@ def test_full_flight_phases_and_landing_on_the_lio_site():
     assert err <= r.cfg.final_xy_tolerance_m, f"landed {err:.2f} m from the site"
     assert r.of(M.RequestTrack)[0].candidate_id == 7
     assert r.of(M.StopTrack), "tracking is stopped once the map is up"
-    assert r.of(M.Land) and r.of(M.Disarm)
+    assert r.of(M.Disarm) and not r.of(M.Land), "touched down under offboard (the default), then disarmed"
     # every velocity command respects the configured limits
     for v in (c.v_map for c in r.of(M.VelocitySetpoint)):
         assert np.linalg.norm(v[:2]) <= r.cfg.max_xy_speed_m_s + 1e-9, v
@@ -959,8 +960,9 @@ def test_descent_profile_slows_near_the_ground():
     assert M.descent_speed_m_s(1.0, cfg) < 0.5 * M.descent_speed_m_s(10.0, cfg)
 
 
-def test_final_descent_commands_slow_down_and_hand_over():
-    r = Scenario()
+@pytest.mark.parametrize("touchdown", ["offboard", "autopilot"])
+def test_final_descent_commands_slow_down_and_touch_down(touchdown):
+    r = Scenario(M.MissionConfig(**FAST, touchdown=touchdown))
     r.to_phase(M.FINAL)
     rows = []
     while r.phase == M.FINAL and r.t < 400:
@@ -975,8 +977,73 @@ def test_final_descent_commands_slow_down_and_hand_over():
     assert high.size and low.size, rows[:5]
     assert low.max() < high.min(), f"near the ground {low.max():.2f} m/s vs high {high.min():.2f} m/s"
     lands = [t for t, c in r.log if isinstance(c, M.Land)]
-    assert lands, "Land hands the touchdown to the autopilot"
+    below = rows[rows[:, 0] < r.cfg.land_handover_height_m - 0.1]
+    assert not below.size, "no velocity setpoints below the handover height"
+    if touchdown == "autopilot":
+        assert lands, "Land hands the touchdown to the autopilot"
+        assert not r.of(M.PositionSetpoint)
+    else:
+        assert not lands, "the mission touches down itself"
+        assert r.of(M.PositionSetpoint), "the touchdown is flown on position setpoints"
     assert r.phase == M.LANDED or r.phase == M.DISARMED
+
+
+def test_touchdown_setpoints_hold_the_site_in_the_autopilot_frame_and_lead_down():
+    # LIO frame 3 m east, 2 m south and 0.5 m up of the autopilot's: the setpoint is the site in
+    # the autopilot's frame, its height touchdown_lead_s x descent_slow_m_s below the vehicle
+    r = Scenario(M.MissionConfig(**FAST), odom_offset=(3.0, -2.0, 0.5))
+    r.to_phase(M.FINAL)
+    r.run_until(lambda r: r.mission._handover, max_s=300, what="commit")
+    n = 0
+    while r.phase == M.FINAL:
+        out = r.tick()
+        for c in r.of(M.PositionSetpoint, out):  # the vehicle has not moved since the telemetry
+            n += 1
+            assert np.allclose(c.p_map[:2], r.target, atol=0.1), (c.p_map, r.target)
+            lead = r.cfg.descent_slow_m_s * r.cfg.touchdown_lead_s
+            assert c.p_map[2] == pytest.approx(r.vehicle.pos[2] - lead, abs=1e-9)
+            assert c.yaw_rad == pytest.approx(0.3)
+        assert r.t < 400
+    assert n >= 1 and r.phase in (M.LANDED, M.DISARMED)
+
+
+@pytest.mark.parametrize("touchdown", ["offboard", "autopilot"])
+def test_touchdown_under_offboard_keeps_steering_to_the_ground(touchdown):
+    # what the touchdown under offboard keeps: the last metres steered onto the site, where the
+    # autopilot's Land holds the position it was handed over at
+    r = Scenario(M.MissionConfig(**FAST, touchdown=touchdown, land_xy_tolerance_m=0.08))
+    r.to_phase(M.FINAL)
+    while not r.mission._handover:
+        r.tick()
+        assert r.phase == M.FINAL and r.t < 300, r.mission.reason
+    # committed 0.8 m up: now the site is refined 6 cm west (the handover tolerance allows 8 cm)
+    r.publish_sites = False
+    site_at_commit = r.mission._site.position.copy()
+    r.mission._site = dataclasses.replace(r.mission._site, position=site_at_commit + [-0.06, 0, 0])
+    r.run_until(lambda r: r.phase in (M.LANDED, M.DISARMED), max_s=30, what="touchdown")
+    off = float(np.linalg.norm(r.vehicle.pos[:2] + r.odom_offset[:2] - r.mission._site.position[:2]))
+    if touchdown == "offboard":
+        assert off < 0.02, f"touched down {off:.3f} m off the site with the mission steering"
+    else:
+        assert off > 0.04, f"the autopilot lands where it was handed over ({off:.3f} m off)"
+
+
+def test_touchdown_under_offboard_falls_back_to_land_without_a_touchdown():
+    # the land detector never fires (the vehicle stands on something the mission cannot see):
+    # touchdown_timeout_s after committing, Land hands the touchdown to the autopilot
+    r = Scenario(M.MissionConfig(**FAST, touchdown_timeout_s=4.0))
+    r.to_phase(M.FINAL)
+    r.run_until(lambda r: r.mission._handover, max_s=300, what="commit")
+    t0 = r.t
+    r.vehicle.ground_z = r.vehicle.pos[2] - 0.3  # stops 0.3 m down, telemetry stays in the air
+    real_tel = r.telemetry
+    r.telemetry = lambda: dataclasses.replace(real_tel(), in_air=True, landed=False)
+    out = r.run_until(lambda r: bool(r.of(M.Land)), max_s=10, what="Land fallback")
+    assert r.t - t0 == pytest.approx(4.0, abs=0.25)
+    assert r.phase == M.FINAL and not vel_cmds(out[-1:])
+    assert not vel_cmds(r.run(1.0)), "no setpoints once the autopilot lands"
+    with pytest.raises(M.MissionConfigError, match="touchdown"):
+        M.MissionConfig(touchdown="drop")
 
 
 def test_final_holds_altitude_until_over_the_site():
@@ -1242,7 +1309,7 @@ def test_final_site_is_not_refined_after_the_touchdown_handover():
     # vehicle was handed over. A failed re-test still aborts.
     r = Scenario(M.MissionConfig(**FAST, site_match_radius_m=1.0))
     r.to_phase(M.FINAL)
-    while not r.of(M.Land):
+    while not r.mission._handover:
         r.tick()
         assert r.phase == M.FINAL and r.t < 300, r.mission.reason
     r.publish_sites = False
@@ -1642,3 +1709,156 @@ def test_ground_station_gone_in_final_lands_and_by_default_changes_nothing():
     r.alive("gcs", alive=False)
     r.run_until(lambda q: q.phase == M.LANDED, max_s=200, what="landing, ground station gone")
     assert M.RETURN not in [c.new for c in r.phase_changes()]
+
+
+# ---- the ground lock (vision/ground_lock) ------------------------------------------------------
+
+
+class WalkingEstimate(Scenario):
+    """The autopilot's estimate (and the LIO frame held to it) walks `walk_m_s` east against the
+    world from FINAL on, as GNSS does; `lock=True` plays vision's ground lock from the truth:
+    once asked, each tick the camera's motion since the anchor over its height (the camera at
+    the vehicle, level ground at z = 0)."""
+
+    def __init__(self, cfg, walk_m_s: float = 0.02, lock: bool = True, **kw) -> None:
+        super().__init__(cfg, **kw)
+        self.walk_m_s, self.lock = walk_m_s, lock
+        self.t_walk: float | None = None
+        self.lock_id: int | None = None
+        self.anchor: tuple[int, float, np.ndarray, float] | None = None  # seq, t, xy, h
+        self.lock_state = "LOCKED"
+        self.scale_factor = 1.0
+        self.anchor_bias = np.zeros(2)  # the anchor frame's nadir point off by this (its attitude error)
+        self.periodic.insert(0, WalkingEstimate._lock)
+
+    def walk(self) -> np.ndarray:
+        return np.zeros(3) if self.t_walk is None else np.array([self.walk_m_s * (self.t - self.t_walk), 0, 0])
+
+    def telemetry(self) -> M.Telemetry:
+        if self.t_walk is None and self.phase == M.FINAL:
+            self.t_walk = self.t
+        tel = super().telemetry()
+        return dataclasses.replace(tel, position_map=tel.position_map + self.walk())
+
+    def send(self, ev) -> list:
+        # the autopilot flies position setpoints on its estimate: in the world, less its walk
+        cmds = self.mission.handle(ev)
+        self.vehicle.apply([dataclasses.replace(c, p_map=c.p_map - self.walk()) if isinstance(c, M.PositionSetpoint)
+                            else c for c in cmds])
+        self.log.extend((self.t, c) for c in cmds)
+        return cmds
+
+    def _lock(self):
+        starts = self.of(M.StartGroundLock)
+        stops = self.of(M.StopGroundLock)
+        if not self.lock or not starts or (stops and stops[-1].request_id == starts[-1].request_id):
+            return None
+        rid = starts[-1].request_id
+        p = self.vehicle.pos
+        h = float(p[2] - self.vehicle.ground_z)
+        if rid != self.lock_id or self.anchor is None:
+            self.lock_id = rid
+            self.anchor = (1, self.t, p[:2].copy(), h)
+        seq, t_a, xy_a, h_a = self.anchor
+        if self.lock_state != "LOCKED":
+            return M.GroundLock(self.t, rid, "LOST", seq, None, None, captured_s=self.t, anchor_captured_s=t_a)
+        bias = self.anchor_bias if self.t > t_a else 0.0  # the anchor frame is its own zero
+        return M.GroundLock(self.t, rid, "LOCKED", seq, (p[:2] - xy_a + bias) / h, h_a / h * self.scale_factor,
+                            captured_s=self.t, anchor_captured_s=t_a)
+
+    def reanchor(self) -> None:
+        seq = self.anchor[0] + 1
+        p = self.vehicle.pos
+        self.anchor = (seq, self.t, p[:2].copy(), float(p[2] - self.vehicle.ground_z))
+
+
+def _land(r: Scenario) -> float:
+    r.to_phase(M.FINAL)
+    r.run_until(lambda r: r.phase in (M.LANDED, M.DISARMED), max_s=200, what="touchdown")
+    return float(np.linalg.norm(r.vehicle.pos[:2] - r.target))
+
+
+@pytest.mark.parametrize("lock", [True, False])
+def test_the_ground_lock_takes_the_estimates_walk_out_of_the_touchdown(lock):
+    # the estimate walks 2 cm/s east through FINAL: without the lock the vehicle lands that far
+    # west of the site (it flies on the estimate); with it, on the site
+    r = WalkingEstimate(M.MissionConfig(**FAST), walk_m_s=0.02, lock=lock, odom_offset=(3.0, -2.0, 0.0))
+    off = _land(r)
+    walked = float(np.linalg.norm(r.walk()))
+    assert walked > 0.2, f"the estimate walked only {walked:.2f} m"
+    starts = r.of(M.StartGroundLock)
+    assert len(starts) == 1 and r.of(M.StopGroundLock)[-1].request_id == starts[0].request_id, "started once, stopped on landing"
+    if lock:
+        assert off < 0.03, f"touched down {off:.3f} m off the site with the lock (the estimate walked {walked:.2f} m)"
+        assert r.mission.lock_counts.get("used", 0) > 50
+    else:
+        assert off > 0.6 * walked, f"{off:.3f} m off without the lock's messages: the walk should show"
+
+
+def test_the_ground_lock_starts_over_the_site_below_its_height_and_can_be_turned_off():
+    cfg = M.MissionConfig(**FAST, ground_lock_max_height_m=5.0)
+    r = WalkingEstimate(cfg, walk_m_s=0.0)
+    r.to_phase(M.FINAL)
+    r.run_until(lambda r: bool(r.of(M.StartGroundLock)), max_s=200, what="lock start")
+    h = r.vehicle.pos[2] - r.vehicle.ground_z
+    assert h <= 5.0 + 0.2 and np.linalg.norm(r.vehicle.pos[:2] - r.target) <= cfg.final_transit_min_dist_m + 0.2
+    r = WalkingEstimate(M.MissionConfig(**FAST, ground_lock_max_height_m=0.0))
+    _land(r)
+    assert not r.of(M.StartGroundLock), "0 turns the lock off"
+
+
+def test_a_lock_correction_too_large_is_refused_and_the_estimate_flown():
+    r = WalkingEstimate(M.MissionConfig(**FAST, ground_lock_max_correction_m=0.3), walk_m_s=0.0)
+    r.to_phase(M.FINAL)
+    r.run_until(lambda r: r.mission.lock_counts.get("used", 0) >= 5, max_s=200, what="lock in use")
+    r.anchor = (1, r.anchor[1], r.anchor[2] + [0.5, 0.0], r.anchor[3])  # vision now says the camera jumped 0.5 m
+    out = r.tick()
+    assert r.mission.lock_counts.get("correction_too_large") == 1
+    assert r.of(M.StopGroundLock, out) and np.allclose(r.mission._lock_corr, 0)
+    notes = [c.text for c in r.of(M.Notice, out)]
+    assert any("ground lock" in t for t in notes), notes
+    r.run(2.0)
+    assert len(r.of(M.StartGroundLock)) == 1, "not asked again in this FINAL"
+    assert r.phase in (M.FINAL, M.LANDED, M.DISARMED)
+
+
+def test_lock_frames_lost_or_of_the_wrong_height_hold_the_correction_and_a_new_chain_carries_it():
+    r = WalkingEstimate(M.MissionConfig(**FAST), walk_m_s=0.05)
+    r.to_phase(M.FINAL)
+    r.run_until(lambda r: r.mission.lock_counts.get("used", 0) >= 40, max_s=200, what="lock in use")
+    corr = r.mission._lock_corr.copy()
+    assert np.linalg.norm(corr) > 0.05, "the walk is being corrected"
+    walk_blind = r.walk().copy()
+    r.lock_state = "LOST"
+    r.run(1.0)
+    assert r.mission.lock_counts["lost"] >= 9 and np.allclose(r.mission._lock_corr, corr)
+    r.lock_state, r.scale_factor = "LOCKED", 2.0  # a scale that says the vehicle is at half its height
+    used = r.mission.lock_counts["used"]
+    r.run(0.5)
+    assert r.mission.lock_counts["height_mismatch"] >= 4 and r.mission.lock_counts["used"] == used
+    r.scale_factor = 1.0
+    r.reanchor()  # vision's chain broke and a new one starts here
+    # the walk while no frame was used, and in each chain's first ground_lock_settle_s (its zero)
+    unseen = float(np.linalg.norm(r.walk() - walk_blind)) + 2 * r.walk_m_s * r.cfg.ground_lock_settle_s
+    r.run(0.5)
+    assert r.mission._lock_anchor_seq == 2
+    # the new chain starts from the held correction (and follows the 2.5 cm walked since)
+    assert np.allclose(r.mission._lock_corr, corr, atol=0.04), (r.mission._lock_corr, corr)
+    r.run_until(lambda r: r.phase in (M.LANDED, M.DISARMED), max_s=200, what="touchdown")
+    off = float(np.linalg.norm(r.vehicle.pos[:2] - r.target))
+    walked = float(np.linalg.norm(r.walk()))
+    assert off < unseen + 0.02 and off < 0.3 * walked, \
+        f"touched down {off:.3f} m off: the walk unseen was {unseen:.3f} m of {walked:.2f} m"
+
+
+@pytest.mark.parametrize("settle_s", [1.0, 0.0])
+def test_a_chains_zero_is_the_mean_of_its_first_frames(settle_s):
+    # the anchor frame's attitude was 0.5 deg off at 9 m: every offset of its chain is 8 cm off;
+    # the first second's mean takes that out (settle 0: the anchor alone, the error stays)
+    r = WalkingEstimate(M.MissionConfig(**FAST, ground_lock_settle_s=settle_s), walk_m_s=0.0)
+    r.anchor_bias = np.array([0.08, 0.0])
+    off = _land(r)
+    if settle_s:
+        assert off < 0.01 and r.mission.lock_counts["settling"] >= 9, off
+    else:
+        assert off == pytest.approx(0.08, abs=0.01)

@@ -209,6 +209,30 @@ def test_commands_without_a_link_are_refused_not_raised():
         assert res.ok is False and "link" in res.error, res
 
 
+def test_the_attitude_is_dated_by_the_autopilots_clock_mapped_onto_ours(monkeypatch):
+    # the attitude arrives with its time_boot stamp and a jittery latency: its stamp is that
+    # time on our clock (through the latency's floor), not the jittery receipt
+    import types
+
+    import services.flight.vehicle as V
+
+    a = V.VehicleAdapter()
+    clock = {"now": 0}
+    monkeypatch.setattr(V.time, "time_ns", lambda: clock["now"])
+    offset = 1_700_000_000_000_000_000  # our epoch minus the autopilot's boot
+    rng = np.random.default_rng(0)
+    for k in range(100):
+        boot_us = 5_000_000 + 50_000 * k  # 20 Hz
+        latency = int(2e6 + rng.uniform(0, 60e6))  # 2-62 ms
+        clock["now"] = offset + boot_us * 1000 + latency
+        a._on_quat(types.SimpleNamespace(w=1.0, x=0.0, y=0.0, z=0.0, timestamp_us=boot_us))
+        if k >= 20:
+            err_ms = (a._quat_stamp_ns - (offset + boot_us * 1000)) / 1e6
+            assert 0 <= err_ms < 6, f"sample {k}: stamped {err_ms:.1f} ms after its capture (latency {latency / 1e6:.0f} ms)"
+    a._on_quat(types.SimpleNamespace(w=1.0, x=0.0, y=0.0, z=0.0, timestamp_us=0))  # no stamp: its receipt
+    assert a._quat_stamp_ns == clock["now"]
+
+
 # ---- scenarios (subprocess) ------------------------------------------------------------------
 
 

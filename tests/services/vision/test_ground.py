@@ -68,3 +68,18 @@ def test_attitude_history_picks_nearest_within_gap():
     np.testing.assert_allclose(h.at(1_020_000_000, 50_000_000), quat_xyzw_to_rot(quat(0, 0, 0.0)))
     assert h.at(2_000_000_000, 50_000_000) is None
     assert AttitudeHistory().at(0, 10) is None
+
+
+def test_attitude_history_interpolates_between_samples():
+    # a turn about z at a constant rate: the attitude 30 ms after a sample is 30% of the way
+    h = AttitudeHistory()
+    h.add(1_000_000_000, quat(0.1, 0, 0.0))
+    h.add(1_100_000_000, quat(0.1, 0, 0.2))
+    R = h.interpolated(1_030_000_000, max_gap_ns=150_000_000)
+    np.testing.assert_allclose(R, quat_xyzw_to_rot(quat(0.1, 0, 0.06)), atol=2e-3)
+    nearest = h.at(1_030_000_000, 150_000_000)
+    assert np.abs(R - nearest).max() > 0.03, "nearest would be the first sample"
+    # outside the samples or across a gap: the nearest within the gap, else None
+    np.testing.assert_allclose(h.interpolated(1_120_000_000, 50_000_000), quat_xyzw_to_rot(quat(0.1, 0, 0.2)))
+    np.testing.assert_allclose(h.interpolated(1_030_000_000, 40_000_000), quat_xyzw_to_rot(quat(0.1, 0, 0.0)))
+    assert h.interpolated(2_000_000_000, 50_000_000) is None
