@@ -174,11 +174,14 @@ class MissionConfig:
     # How the last land_handover_height_m are flown. "offboard": offboard position setpoints on
     # the site (the autopilot's own position loop holds it; velocity setpoints on the mission's
     # 10 Hz loop let a 1 m/s gust push the vehicle 0.25 m in those 2 s, closed loop), the height
-    # target touchdown_lead_s x descent_slow_m_s below the vehicle, until the autopilot reports
+    # target touchdown_lead_s x touchdown_speed_m_s below the vehicle, until the autopilot reports
     # landed (its land detector); Land after touchdown_timeout_s. "autopilot": Land at the
     # handover height (PX4 land mode holds where it was handed over: in session 14's evaluation
     # 2-8 cm off the site, and it moved 6 cm more in the 2.5 s land)
     touchdown: str = "offboard"
+    # PX4 lands at 0.7 m/s (MPC_LAND_SPEED); slower is longer in the gusts near the ground (the
+    # evaluation's 1 m/s gusts moved the vehicle 0.1-0.3 m in the 2.7 s the last 0.8 m took at 0.3)
+    touchdown_speed_m_s: float = 0.5
     touchdown_lead_s: float = 1.0
     touchdown_timeout_s: float = 10.0
     # The ground lock (vision/ground_lock): once over the site in FINAL and below this height,
@@ -293,6 +296,9 @@ class MissionConfig:
             raise MissionConfigError(f"mission.final_position: {self.final_position!r} not in {FINAL_POSITIONS}")
         if self.touchdown not in TOUCHDOWNS:
             raise MissionConfigError(f"mission.touchdown: {self.touchdown!r} not in {TOUCHDOWNS}")
+        if not (0 < self.touchdown_speed_m_s <= self.max_down_speed_m_s and self.touchdown_lead_s > 0):
+            raise MissionConfigError("mission.touchdown_speed_m_s/touchdown_lead_s: need 0 < speed <= "
+                                     "max_down_speed_m_s and a positive lead")
         if self.search_pattern not in SEARCH_PATTERNS:
             raise MissionConfigError(f"mission.search_pattern: {self.search_pattern!r} not in {SEARCH_PATTERNS}")
         if self.mapping_lost_action not in MAPPING_LOST_ACTIONS:
@@ -2025,7 +2031,7 @@ class Mission:
         c = self.cfg
         ap = self._pos()
         xy = np.asarray(self._site.position[:2], float) - (p_final[:2] - ap[:2])  # the site as the autopilot sees it
-        z = float(ap[2]) - c.descent_slow_m_s * c.touchdown_lead_s
+        z = float(ap[2]) - c.touchdown_speed_m_s * c.touchdown_lead_s
         self._emit(PositionSetpoint(np.array([xy[0], xy[1], z]), yaw_rad=self._site.yaw_rad))
 
     def _step_hold(self) -> None:

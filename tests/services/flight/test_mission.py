@@ -990,7 +990,7 @@ def test_final_descent_commands_slow_down_and_touch_down(touchdown):
 
 def test_touchdown_setpoints_hold_the_site_in_the_autopilot_frame_and_lead_down():
     # LIO frame 3 m east, 2 m south and 0.5 m up of the autopilot's: the setpoint is the site in
-    # the autopilot's frame, its height touchdown_lead_s x descent_slow_m_s below the vehicle
+    # the autopilot's frame, its height touchdown_lead_s x touchdown_speed_m_s below the vehicle
     r = Scenario(M.MissionConfig(**FAST), odom_offset=(3.0, -2.0, 0.5))
     r.to_phase(M.FINAL)
     r.run_until(lambda r: r.mission._handover, max_s=300, what="commit")
@@ -1000,7 +1000,7 @@ def test_touchdown_setpoints_hold_the_site_in_the_autopilot_frame_and_lead_down(
         for c in r.of(M.PositionSetpoint, out):  # the vehicle has not moved since the telemetry
             n += 1
             assert np.allclose(c.p_map[:2], r.target, atol=0.1), (c.p_map, r.target)
-            lead = r.cfg.descent_slow_m_s * r.cfg.touchdown_lead_s
+            lead = r.cfg.touchdown_speed_m_s * r.cfg.touchdown_lead_s
             assert c.p_map[2] == pytest.approx(r.vehicle.pos[2] - lead, abs=1e-9)
             assert c.yaw_rad == pytest.approx(0.3)
         assert r.t < 400
@@ -1044,6 +1044,8 @@ def test_touchdown_under_offboard_falls_back_to_land_without_a_touchdown():
     assert not vel_cmds(r.run(1.0)), "no setpoints once the autopilot lands"
     with pytest.raises(M.MissionConfigError, match="touchdown"):
         M.MissionConfig(touchdown="drop")
+    with pytest.raises(M.MissionConfigError, match="touchdown_speed_m_s"):
+        M.MissionConfig(touchdown_speed_m_s=0.0)
 
 
 def test_final_holds_altitude_until_over_the_site():
