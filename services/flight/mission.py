@@ -190,6 +190,10 @@ class MissionConfig:
     # nothing else sees it). 0: off. The correction is refused (and the lock dropped) beyond
     # ground_lock_max_correction_m; frames from below ground_lock_min_height_m are not used.
     ground_lock_max_height_m: float = 10.0
+    # ... and once FINAL descends (within its xy tolerance) no faster than this sideways: the
+    # anchor and the chain's zero pair an image with the estimate at its capture time, and the
+    # two clocks are a telemetry period apart (at 1 m/s that is 10 cm, closed loop)
+    ground_lock_max_speed_m_s: float = 0.3
     ground_lock_min_height_m: float = 0.3
     ground_lock_max_correction_m: float = 1.0
     ground_lock_height_tolerance: float = 0.3  # the lock's height vs the estimate's, as a fraction
@@ -995,6 +999,9 @@ class Mission:
             raise MissionInputError(f"ground_lock.scale: {ev.scale}")
         site_z = float(self._site.position[2])
         t = ev.captured_s if ev.captured_s is not None else ev.now_s
+        if self._tel is not None and float(np.linalg.norm(self._tel.velocity_map[:2])) > 2 * c.ground_lock_max_speed_m_s:
+            self._lock_count("moving")  # a gust: image and estimate times apart by more than the walk
+            return
         if ev.anchor_seq != self._lock_anchor_seq:  # a new chain: where its anchor frame was taken
             t_a = ev.anchor_captured_s if ev.anchor_captured_s is not None else t
             if not self._pos_hist or t_a < self._pos_hist[0][0]:
@@ -2005,7 +2012,9 @@ class Mission:
             self._velocity(np.array([v_xy[0], v_xy[1], vz]), self._site.yaw_rad)
             return
         self._final_near = True
-        if not self._lock_active and not self._lock_refused and 0 < h <= c.ground_lock_max_height_m:
+        if (not self._lock_active and not self._lock_refused and 0 < h <= c.ground_lock_max_height_m
+                and dist <= final_xy_tolerance_m(h, c)
+                and float(np.linalg.norm(self._tel.velocity_map[:2])) <= c.ground_lock_max_speed_m_s):
             self._start_ground_lock()
         if self._handover:  # touchdown under offboard: on the site until the land detector
             self._touchdown_setpoint(p)

@@ -302,7 +302,10 @@ class VisionService(Service):
             self._ground_lock(frame)
         tracking = self.tracker is not None and self.track_request is not None
         now = time.monotonic()
-        seg_due = not tracking or (self.config.segmentation.rate_hz_while_tracking > 0 and
+        # while tracking or locked (FINAL: mapping fuses no masks from low down) segmentation runs
+        # at its lower rate, so the tracker and the lock get every frame
+        busy = tracking or self.lock_request is not None
+        seg_due = not busy or (self.config.segmentation.rate_hz_while_tracking > 0 and
                                    now - self._last_seg_t >= 1.0 / self.config.segmentation.rate_hz_while_tracking)
         labels = None
         if seg_due:

@@ -287,3 +287,80 @@ def test_candidate_history_resolves_by_frame():
     assert h.resolve(1, 0) == (None, "stale_candidates")  # only 2 sets held
     assert h.resolve(3, 5) == (None, "unknown_target")
     assert h.resolve(None, 0)[0].class_index == GRASS  # no seq: the newest set
+
+
+def test_ground_lock_request_measures_the_cameras_motion_over_the_ground(tmp_path, client_settings):
+    """flight/ground_lock_request -> vision/ground_lock on a real bus: a textured ground shifted by
+    known pixels in a level view (attitude from flight/telemetry, mount from the calibration)."""
+    from pathlib import Path
+
+    from services.runtime.calibration import load_calibration
+    from shared_schema.keys import FLIGHT_GROUND_LOCK_REQUEST, FLIGHT_TELEMETRY, VISION_GROUND_LOCK
+
+    calib = Path(__file__).resolve().parents[3] / "deploy" / "calibration" / "sim_uav.toml"
+    R_body_camera = load_calibration(str(calib)).matrix("T_body_camera")[:3, :3]
+    model = bright_is_paved_model(tmp_path / "toy.onnx", H, W)
+    cfg = VisionConfig(vehicle_id="v5", zenoh=client_settings, calibration=str(calib),
+                       segmentation={"model": str(model), "intra_op_threads": 1}, tracker={"enabled": False},
+                       preview={"rate_hz": 0.0})
+    svc = VisionService(cfg)
+    th = threading.Thread(target=svc.run, daemon=True)
+    th.start()
+    w, h, f = 320, 240, 250.0
+    Kb = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+    rng = np.random.default_rng(3)
+    ground = cv2.GaussianBlur((rng.random((h + 80, w + 80)) * 255).astype(np.uint8), (0, 0), 2.0)
+    ground = cv2.normalize(ground, None, 0, 255, cv2.NORM_MINMAX)
+
+    def frame(seq, dx):  # the ground seen shifted dx px along image x
+        g = ground[40:40 + h, 40 - dx:40 - dx + w]
+        img = np.repeat(g[:, :, None], 3, axis=2).copy()
+        return m.CameraImage(stamp_ns=1_000_000_000 + 100_000_000 * seq, seq=seq, encoding="rgb8", data=img,
+                             jpeg=None, info=m.CameraInfo(w, h, Kb, np.zeros(5)))
+
+    def telemetry(seq):  # level, at the frame's time
+        return m.Telemetry(stamp_ns=1_000_000_000 + 100_000_000 * seq, position_m=np.array([0, 0, 5.0]),
+                           velocity_mps=np.zeros(3), quat_xyzw=np.array([0, 0, 0, 1.0]), armed=True, in_air=True,
+                           landed_state="IN_AIR", flight_mode="OFFBOARD", battery_remaining=0.8,
+                           latitude_deg=float("nan"), longitude_deg=float("nan"), altitude_amsl_m=float("nan"))
+
+    try:
+        with open_session(client_settings) as s:
+            bus = Bus(s, Keys("v5"))
+            locks = Fifo(1000)
+            bus.subscribe(VISION_GROUND_LOCK, locks.put)
+            cam, tel, req = bus.publisher(CAMERA_IMAGE), bus.publisher(FLIGHT_TELEMETRY), \
+                bus.publisher(FLIGHT_GROUND_LOCK_REQUEST)
+            time.sleep(0.5)
+            cam.put(frame(0, 0))  # before any request: no lock output
+            time.sleep(0.5)
+            assert locks.take(0.2) is None
+            req.put(m.GroundLockRequest(stamp_ns=1, request_id=3, source="test"))
+            time.sleep(0.3)
+            cam.put(frame(1, 0))  # no telemetry yet: no attitude
+            r = locks.take(5.0)
+            assert r is not None and r.state == "LOST" and r.why == "no_attitude", r
+            got = []
+            for k in range(2, 10):
+                tel.put(telemetry(k - 1))
+                tel.put(telemetry(k + 1))
+                time.sleep(0.1)
+                cam.put(frame(k, 3 * (k - 2)))  # 3 px per frame
+                r = locks.take(5.0)
+                assert r is not None and r.request_id == 3, r
+                got.append(r)
+            assert all(r.state == "LOCKED" for r in got), [(r.state, r.why) for r in got]
+            assert len({r.anchor_seq for r in got}) == 1 and np.allclose(got[0].offset_h, 0)
+            for k, r in enumerate(got):  # the ground moved +3k px along image x: the camera -3k px
+                d_cam = np.array([-3.0 * k / f, 0.0, 0.0])
+                expect = (R_body_camera @ d_cam)[:2]  # level body: map = body
+                assert np.allclose(r.offset_h, expect, atol=0.002), (k, r.offset_h, expect)
+                assert r.scale == pytest.approx(1.0, abs=0.01)
+            req.put(m.GroundLockRequest(stamp_ns=2, request_id=3, source="test", stop=True))
+            time.sleep(0.3)
+            cam.put(frame(20, 0))
+            time.sleep(0.5)
+            assert locks.take(0.3) is None, "no lock output after the stop"
+    finally:
+        svc.request_stop()
+        th.join(timeout=5)
