@@ -200,6 +200,11 @@ class MissionConfig:
     # a chain's first frames set its zero: their mean, not the anchor frame alone (whose attitude
     # error, 0.3 deg at 10 m, would offset the whole chain by 5 cm); the walk in this time is not seen
     ground_lock_settle_s: float = 1.0
+    # the walk moves the correction millimetres per frame: a frame that moves it more than this
+    # is a misregistration (closed loop: a 0.13 m step that stayed); after
+    # ground_lock_jump_restart such frames in a row the chain is restarted (a bad keyframe)
+    ground_lock_max_step_m: float = 0.05
+    ground_lock_jump_restart: int = 5
     site_match_radius_m: float = 1.0
     # no abort on a falling score: the score (eq. 5) is a product of three floored reciprocals
     # and on safe ground moves 2-3x as the map refines (closed loop: 3.8e5 -> 1.8e5 on a pad);
@@ -816,6 +821,7 @@ class Mission:
         self._lock_settle: list[np.ndarray] = []  # a chain's first raw corrections
         self._lock_bias: np.ndarray | None = None  # their mean: the chain's zero
         self._lock_t0 = 0.0
+        self._lock_jumps = 0
         self._lock_refused = False
         self.lock_counts: dict[str, int] = {}
         self._handover_since = 0.0
@@ -1036,6 +1042,16 @@ class Mission:
                 return
             self._lock_bias = np.mean(self._lock_settle, axis=0)
         corr = self._lock_carried + raw - self._lock_bias
+        if float(np.linalg.norm(corr - self._lock_corr)) > c.ground_lock_max_step_m:
+            self._lock_count("jump")
+            self._lock_jumps += 1
+            if self._lock_jumps >= c.ground_lock_jump_restart:
+                self._lock_count("restart")
+                self._lock_jumps = 0
+                self._stop_ground_lock()
+                self._start_ground_lock()  # a new chain, carrying the correction held
+            return
+        self._lock_jumps = 0
         n = float(np.linalg.norm(corr))
         if n > c.ground_lock_max_correction_m:
             self._lock_count("correction_too_large")

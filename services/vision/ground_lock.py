@@ -47,8 +47,8 @@ class GroundLockSettings:
     features: int = 800  # ORB corners per frame
     fast_threshold: int = 2  # low: a concrete pad from 6 m has a grey-level spread of 7 (after the blur)
     ransac_px: float = 1.5
-    min_inliers: int = 15
-    min_inlier_fraction: float = 0.12
+    min_inliers: int = 20  # 15 let wrong fits through on aliased grass from 7 m (closed loop)
+    min_inlier_fraction: float = 0.2
     max_rotation_deg: float = 6.0  # rotation left after the attitude is taken out
     max_scale_step: float = 1.6  # a frame this much closer or farther than its keyframe is refused
     rekey_scale: float = 1.25  # new keyframe when the height changed this much ...

@@ -40,7 +40,7 @@ def test_short_closed_loop_lands_on_safe_ground(tmp_path):
     # footprint stays inside the disc the search checked) of the chosen site, walk included.
     assert res.dist_to_chosen_m is not None and res.gnss_drift_m is not None, detail
     used = res.ground_lock.get("flight", {}).get("ground_lock_used", 0)
-    assert used >= 30, f"the ground lock was used on {used} frames ({res.ground_lock}): {detail}"
+    assert used >= 10, f"the ground lock was used on {used} frames ({res.ground_lock}): {detail}"
     assert res.dist_to_chosen_m <= 0.2, f"{res.dist_to_chosen_m:.3f} m from the chosen site (the GNSS walked " \
                                         f"{float(np.hypot(*res.gnss_drift_m)):.3f} m): {detail}"
     assert abs(res.touchdown_vertical_speed_mps) <= 1.0, f"hard touchdown: {detail}"

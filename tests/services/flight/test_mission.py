@@ -1813,8 +1813,12 @@ def test_a_lock_correction_too_large_is_refused_and_the_estimate_flown():
     r = WalkingEstimate(M.MissionConfig(**FAST, ground_lock_max_correction_m=0.3), walk_m_s=0.0)
     r.to_phase(M.FINAL)
     r.run_until(lambda r: r.mission.lock_counts.get("used", 0) >= 5, max_s=200, what="lock in use")
-    r.anchor = (1, r.anchor[1], r.anchor[2] + [0.5, 0.0], r.anchor[3])  # vision now says the camera jumped 0.5 m
-    out = r.tick()
+    out = []
+    for _ in range(20):  # vision's measure creeps away 3 cm a frame (each step a plausible one)
+        r.anchor = (1, r.anchor[1], r.anchor[2] + [0.03, 0.0], r.anchor[3])
+        out = r.tick()
+        if r.mission.lock_counts.get("correction_too_large"):
+            break
     assert r.mission.lock_counts.get("correction_too_large") == 1
     assert r.of(M.StopGroundLock, out) and np.allclose(r.mission._lock_corr, 0)
     notes = [c.text for c in r.of(M.Notice, out)]
@@ -1855,12 +1859,33 @@ def test_lock_frames_lost_or_of_the_wrong_height_hold_the_correction_and_a_new_c
 
 @pytest.mark.parametrize("settle_s", [1.0, 0.0])
 def test_a_chains_zero_is_the_mean_of_its_first_frames(settle_s):
-    # the anchor frame's attitude was 0.5 deg off at 9 m: every offset of its chain is 8 cm off;
-    # the first second's mean takes that out (settle 0: the anchor alone, the error stays)
+    # the anchor frame's attitude was 0.3 deg off at 8 m: every offset of its chain is 4 cm off
+    # (under the per-frame step limit); the first second's mean takes that out (settle 0: the
+    # anchor alone, the error stays)
     r = WalkingEstimate(M.MissionConfig(**FAST, ground_lock_settle_s=settle_s), walk_m_s=0.0)
-    r.anchor_bias = np.array([0.08, 0.0])
+    r.anchor_bias = np.array([0.04, 0.0])
     off = _land(r)
     if settle_s:
         assert off < 0.01 and r.mission.lock_counts["settling"] >= 9, off
     else:
-        assert off == pytest.approx(0.08, abs=0.01)
+        assert off == pytest.approx(0.04, abs=0.01)
+
+
+def test_a_lock_frame_that_jumps_is_not_used_and_a_chain_that_stays_off_is_restarted():
+    r = WalkingEstimate(M.MissionConfig(**FAST), walk_m_s=0.0)
+    r.to_phase(M.FINAL)
+    r.run_until(lambda r: r.mission.lock_counts.get("used", 0) >= 20, max_s=200, what="lock in use")
+    corr = r.mission._lock_corr.copy()
+    xy_a = r.anchor[2].copy()
+    r.anchor = (1, r.anchor[1], xy_a + [0.15, 0.0], r.anchor[3])  # one misregistered frame: 15 cm
+    r.tick()
+    assert r.mission.lock_counts["jump"] == 1 and np.allclose(r.mission._lock_corr, corr)
+    r.anchor = (1, r.anchor[1], xy_a, r.anchor[3])  # the next frames are fine again
+    r.run(0.3)
+    assert r.mission.lock_counts["jump"] == 1 and r.mission.lock_counts["used"] > 20
+    r.anchor = (1, r.anchor[1], xy_a + [0.15, 0.0], r.anchor[3])  # a bad keyframe: off from now on
+    r.run(0.6)
+    assert r.mission.lock_counts.get("restart") == 1 and len(r.of(M.StartGroundLock)) == 2
+    assert np.allclose(r.mission._lock_corr, corr, atol=0.01), "the new chain carries the correction held"
+    off = _land(r) if r.phase == M.FINAL else float(np.linalg.norm(r.vehicle.pos[:2] - r.target))
+    assert off < 0.03, off

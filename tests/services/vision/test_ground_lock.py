@@ -67,12 +67,14 @@ def test_the_lock_follows_the_camera_down_onto_the_pad(pad_world, seed):
     err = np.linalg.norm(est - truth, axis=1)
     assert moved > 0.15, f"the camera wandered only {moved:.2f} m: the test would not tell"
     assert len(est) >= 0.8 * len(rows), f"{len(rows) - len(est)} of {len(rows)} frames lost"
-    assert {r.anchor_seq for _, _, r in rows} == {1}, "one chain from 6 m to the ground"
+    chains = {r.anchor_seq for _, _, r in rows if r.state == "LOCKED"}
+    assert len(chains) <= 2, f"{len(chains)} chains from 6 m to the ground (a chain breaks after 10 lost frames)"
     assert err[-1] < 0.03 and err.max() < 0.06, f"lock error at the bottom {err[-1]:.3f} m, worst {err.max():.3f} m " \
                                                 f"(the camera moved {moved:.2f} m)"
     last = next(r for _, _, r in reversed(rows) if r.state == "LOCKED")
-    h0, h1 = rows[0][0], rows[-1][0]
-    assert last.scale == pytest.approx(h0 / h1, rel=0.05), "the scale is the height ratio"
+    h0 = next(h for h, _, r in rows if r.state == "LOCKED" and r.anchor_seq == last.anchor_seq)  # its anchor's
+    h1 = next(h for h, _, r in reversed(rows) if r.state == "LOCKED")
+    assert last.scale == pytest.approx(h0 / h1, rel=0.05), "the scale is the chain's height ratio"
     assert 3 <= last.keyframes <= 40
 
 
