@@ -187,15 +187,19 @@ class MissionConfig:
     # The ground lock (vision/ground_lock): once over the site in FINAL and below this height,
     # vision measures the camera's motion over the ground from the images, and FINAL flies on the
     # autopilot's estimate corrected by it (the estimate walks like GNSS; over a featureless pad
-    # nothing else sees it). 0: off. The correction is refused (and the lock dropped) beyond
-    # ground_lock_max_correction_m; frames from below ground_lock_min_height_m are not used.
-    ground_lock_max_height_m: float = 10.0
+    # nothing else sees it). 0: off, the default for now: in the closed loop the telemetry's
+    # attitude reaches vision 0.12 s late against the images' clock (0.56 deg rms, 5 cm on the
+    # ground from 5 m; 0.04 deg with the lag taken out), and three evaluations with it on did not
+    # beat session 14's touchdowns (BENCHMARKS.md, session 15). The correction is refused (and the
+    # lock dropped) beyond ground_lock_max_correction_m; frames from below
+    # ground_lock_min_height_m are not used.
+    ground_lock_max_height_m: float = 0.0
     # ... and once FINAL descends (within its xy tolerance) no faster than this sideways: the
     # anchor and the chain's zero pair an image with the estimate at its capture time, and the
     # two clocks are a telemetry period apart (at 1 m/s that is 10 cm, closed loop)
     ground_lock_max_speed_m_s: float = 0.3
     ground_lock_min_height_m: float = 0.3
-    ground_lock_max_correction_m: float = 1.0
+    ground_lock_max_correction_m: float = 0.3  # the site's margin: more is an error, not the walk
     ground_lock_height_tolerance: float = 0.3  # the lock's height vs the estimate's, as a fraction
     # a chain's first frames set its zero: their mean, not the anchor frame alone (whose attitude
     # error, 0.3 deg at 10 m, would offset the whole chain by 5 cm); the walk in this time is not seen

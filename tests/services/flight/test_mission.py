@@ -1715,6 +1715,9 @@ def test_ground_station_gone_in_final_lands_and_by_default_changes_nothing():
 
 # ---- the ground lock (vision/ground_lock) ------------------------------------------------------
 
+# on (it is off by default), with room for these tests' walks (the default refuses over 0.3 m)
+LOCK = dict(ground_lock_max_height_m=10.0, ground_lock_max_correction_m=1.0)
+
 
 class WalkingEstimate(Scenario):
     """The autopilot's estimate (and the LIO frame held to it) walks `walk_m_s` east against the
@@ -1784,7 +1787,7 @@ def _land(r: Scenario) -> float:
 def test_the_ground_lock_takes_the_estimates_walk_out_of_the_touchdown(lock):
     # the estimate walks 2 cm/s east through FINAL: without the lock the vehicle lands that far
     # west of the site (it flies on the estimate); with it, on the site
-    r = WalkingEstimate(M.MissionConfig(**FAST), walk_m_s=0.02, lock=lock, odom_offset=(3.0, -2.0, 0.0))
+    r = WalkingEstimate(M.MissionConfig(**FAST, **LOCK), walk_m_s=0.02, lock=lock, odom_offset=(3.0, -2.0, 0.0))
     off = _land(r)
     walked = float(np.linalg.norm(r.walk()))
     assert walked > 0.2, f"the estimate walked only {walked:.2f} m"
@@ -1798,19 +1801,19 @@ def test_the_ground_lock_takes_the_estimates_walk_out_of_the_touchdown(lock):
 
 
 def test_the_ground_lock_starts_over_the_site_below_its_height_and_can_be_turned_off():
-    cfg = M.MissionConfig(**FAST, ground_lock_max_height_m=5.0)
+    cfg = M.MissionConfig(**FAST, **{**LOCK, "ground_lock_max_height_m": 5.0})
     r = WalkingEstimate(cfg, walk_m_s=0.0)
     r.to_phase(M.FINAL)
     r.run_until(lambda r: bool(r.of(M.StartGroundLock)), max_s=200, what="lock start")
     h = r.vehicle.pos[2] - r.vehicle.ground_z
     assert h <= 5.0 + 0.2 and np.linalg.norm(r.vehicle.pos[:2] - r.target) <= cfg.final_transit_min_dist_m + 0.2
-    r = WalkingEstimate(M.MissionConfig(**FAST, ground_lock_max_height_m=0.0))
+    r = WalkingEstimate(M.MissionConfig(**FAST))
     _land(r)
-    assert not r.of(M.StartGroundLock), "0 turns the lock off"
+    assert not r.of(M.StartGroundLock), "off by default (ground_lock_max_height_m = 0)"
 
 
 def test_a_lock_correction_too_large_is_refused_and_the_estimate_flown():
-    r = WalkingEstimate(M.MissionConfig(**FAST, ground_lock_max_correction_m=0.3), walk_m_s=0.0)
+    r = WalkingEstimate(M.MissionConfig(**FAST, **{**LOCK, "ground_lock_max_correction_m": 0.3}), walk_m_s=0.0)
     r.to_phase(M.FINAL)
     r.run_until(lambda r: r.mission.lock_counts.get("used", 0) >= 5, max_s=200, what="lock in use")
     out = []
@@ -1829,7 +1832,7 @@ def test_a_lock_correction_too_large_is_refused_and_the_estimate_flown():
 
 
 def test_lock_frames_lost_or_of_the_wrong_height_hold_the_correction_and_a_new_chain_carries_it():
-    r = WalkingEstimate(M.MissionConfig(**FAST), walk_m_s=0.05)
+    r = WalkingEstimate(M.MissionConfig(**FAST, **LOCK), walk_m_s=0.05)
     r.to_phase(M.FINAL)
     r.run_until(lambda r: r.mission.lock_counts.get("used", 0) >= 40, max_s=200, what="lock in use")
     corr = r.mission._lock_corr.copy()
@@ -1862,7 +1865,7 @@ def test_a_chains_zero_is_the_mean_of_its_first_frames(settle_s):
     # the anchor frame's attitude was 0.3 deg off at 8 m: every offset of its chain is 4 cm off
     # (under the per-frame step limit); the first second's mean takes that out (settle 0: the
     # anchor alone, the error stays)
-    r = WalkingEstimate(M.MissionConfig(**FAST, ground_lock_settle_s=settle_s), walk_m_s=0.0)
+    r = WalkingEstimate(M.MissionConfig(**FAST, **LOCK, ground_lock_settle_s=settle_s), walk_m_s=0.0)
     r.anchor_bias = np.array([0.04, 0.0])
     off = _land(r)
     if settle_s:
@@ -1872,7 +1875,7 @@ def test_a_chains_zero_is_the_mean_of_its_first_frames(settle_s):
 
 
 def test_a_lock_frame_that_jumps_is_not_used_and_a_chain_that_stays_off_is_restarted():
-    r = WalkingEstimate(M.MissionConfig(**FAST), walk_m_s=0.0)
+    r = WalkingEstimate(M.MissionConfig(**FAST, **LOCK), walk_m_s=0.0)
     r.to_phase(M.FINAL)
     r.run_until(lambda r: r.mission.lock_counts.get("used", 0) >= 20, max_s=200, what="lock in use")
     corr = r.mission._lock_corr.copy()
