@@ -304,11 +304,15 @@ class VehicleAdapter:
         self._quat_xyzw = qm
         now = time.time_ns()
         ts_us = int(getattr(q, "timestamp_us", 0) or 0)
+        stamp = now
         if ts_us > 0:
             self._quat_clock.append(now - ts_us * 1000)
-            self._quat_stamp_ns = ts_us * 1000 + min(self._quat_clock)
-        else:
-            self._quat_stamp_ns = now
+            stamp = ts_us * 1000 + min(self._quat_clock)
+            if not 0 <= now - stamp <= 500_000_000:  # the autopilot's clock jumped (a restart, a
+                self._count("attitude_clock_jump")  # simulator's skip): its receipt, and anew
+                self._quat_clock.clear()
+                stamp = now
+        self._quat_stamp_ns = stamp
         self._yaw = yaw_of_quat_xyzw(qm)
 
     def _on_armed(self, armed: bool) -> None:

@@ -231,6 +231,15 @@ def test_the_attitude_is_dated_by_the_autopilots_clock_mapped_onto_ours(monkeypa
             assert 0 <= err_ms < 6, f"sample {k}: stamped {err_ms:.1f} ms after its capture (latency {latency / 1e6:.0f} ms)"
     a._on_quat(types.SimpleNamespace(w=1.0, x=0.0, y=0.0, z=0.0, timestamp_us=0))  # no stamp: its receipt
     assert a._quat_stamp_ns == clock["now"]
+    # the autopilot's clock falls 8 s behind (a simulator skipping physics): never a stamp over
+    # 0.5 s from the receipt; the mapping starts anew and holds again
+    for k in range(100, 130):
+        boot_us = 5_000_000 + 50_000 * k - 8_000_000
+        clock["now"] = offset + (boot_us + 8_000_000) * 1000 + 3_000_000
+        a._on_quat(types.SimpleNamespace(w=1.0, x=0.0, y=0.0, z=0.0, timestamp_us=boot_us))
+        assert 0 <= clock["now"] - a._quat_stamp_ns <= 500_000_000, k
+    assert a.counters.get("attitude_clock_jump") == 1
+    assert clock["now"] - a._quat_stamp_ns == 0  # a constant latency is part of the mapped offset
 
 
 # ---- scenarios (subprocess) ------------------------------------------------------------------
