@@ -187,10 +187,11 @@ class MissionConfig:
     # The ground lock (vision/ground_lock): once over the site in FINAL and below this height,
     # vision measures the camera's motion over the ground from the images, and FINAL flies on the
     # autopilot's estimate corrected by it (the estimate walks like GNSS; over a featureless pad
-    # nothing else sees it). 0: off, the default for now: in the closed loop the telemetry's
-    # attitude reaches vision 0.12 s late against the images' clock (0.56 deg rms, 5 cm on the
-    # ground from 5 m; 0.04 deg with the lag taken out), and three evaluations with it on did not
-    # beat session 14's touchdowns (BENCHMARKS.md, session 15). The correction is refused (and the
+    # nothing else sees it). 0: off, the default for now: on 12 clean evaluation trials it took
+    # 0.02 m off the mean touchdown (0.091 vs 0.109 m), but its later settings were tuned on a
+    # starved host, and there the telemetry's attitude reached vision 0.12 s late against the
+    # images' clock (0.56 deg rms, 5 cm on the ground from 5 m; BENCHMARKS.md, session 15), not
+    # yet measured on a clean one. The correction is refused (and the
     # lock dropped) beyond ground_lock_max_correction_m; frames from below
     # ground_lock_min_height_m are not used.
     ground_lock_max_height_m: float = 0.0
