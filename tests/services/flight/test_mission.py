@@ -1048,6 +1048,79 @@ def test_touchdown_under_offboard_falls_back_to_land_without_a_touchdown():
         M.MissionConfig(touchdown_speed_m_s=0.0)
 
 
+class GustyTouchdown(Scenario):
+    """After the commit to touch down, a gust holds the vehicle ``push`` (m, east) off wherever
+    the autopilot puts it, while ``gust(rig)`` is true."""
+
+    def __init__(self, cfg, push=0.15, **kw):
+        super().__init__(cfg, **kw)
+        self.push = np.array([push, 0.0, 0.0])
+        self.gust = lambda r: False
+
+    def tick(self):
+        step = self.vehicle.step
+
+        def pushed(dt):
+            step(dt)
+            v = self.vehicle
+            if self.gust(self) and v.mode == "position":
+                v.pos = np.array([*(v.target[:2] + self.push[:2]), v.pos[2]])
+        self.vehicle.step = pushed
+        try:
+            return super().tick()
+        finally:
+            self.vehicle.step = step
+
+
+def _to_commit(r):
+    r.to_phase(M.FINAL)
+    r.run_until(lambda r: r.mission._handover, max_s=300, what="commit")
+    r.vehicle.speed_m_s = r.cfg.touchdown_speed_m_s  # from here at an autopilot's pace, not in a tick
+    return r.t
+
+
+def test_touchdown_waits_out_a_gust_that_carries_the_vehicle_off_the_site():
+    # a gust holds the vehicle 0.15 m off for 2 s just after the commit (0.8 m up): the height
+    # is held, not flown down, until it is back within touchdown_hold_xy_m; then it touches down
+    r = GustyTouchdown(M.MissionConfig(**FAST))
+    t0 = _to_commit(r)
+    r.gust = lambda r: r.t < t0 + 2.0
+    h0 = r.vehicle.pos[2]
+    zs = [c.p_map[2] for c in r.of(M.PositionSetpoint, r.run(1.9))]
+    assert zs and max(zs) - min(zs) < 1e-9, "one height held through the gust"
+    assert r.vehicle.pos[2] == pytest.approx(h0, abs=0.06), "no descent while 0.15 m off"
+    r.run_until(lambda r: r.phase in (M.LANDED, M.DISARMED), max_s=8, what="touchdown after the gust")
+    off = float(np.linalg.norm(r.vehicle.pos[:2] + r.odom_offset[:2] - r.mission._site.position[:2]))
+    assert off < 0.02 and r.mission.touchdown_holds == 1
+    assert not r.of(M.Land), "touched down under offboard, no fallback"
+
+
+def test_touchdown_hold_is_bounded_and_never_below_the_commit_height():
+    # a gust that never ends: the descent resumes after touchdown_max_hold_s and lands before
+    # touchdown_timeout_s hands it to the autopilot
+    r = GustyTouchdown(M.MissionConfig(**FAST, touchdown_max_hold_s=2.0))
+    t0 = _to_commit(r)
+    r.gust = lambda r: True
+    r.run_until(lambda r: r.phase in (M.LANDED, M.DISARMED), max_s=8, what="touchdown in a steady push")
+    assert r.t - t0 == pytest.approx(2.0 + 0.8 / r.cfg.touchdown_speed_m_s, abs=0.6)
+    assert not r.of(M.Land)
+    # ... and a gust that starts below touchdown_commit_height_m does not stop the descent
+    r = GustyTouchdown(M.MissionConfig(**FAST))
+    _to_commit(r)
+    site_z = r.mission._site.position[2] - r.odom_offset[2]
+    r.gust = lambda r: r.vehicle.pos[2] - site_z < r.cfg.touchdown_commit_height_m
+    t1 = None
+    while r.phase == M.FINAL:
+        r.tick()
+        if t1 is None and r.gust(r):
+            t1 = r.t
+        assert r.t < 400
+    assert t1 is not None and r.t - t1 < 1.5 * r.cfg.touchdown_commit_height_m / r.cfg.touchdown_speed_m_s + 0.3
+    assert r.mission.touchdown_holds == 0
+    with pytest.raises(M.MissionConfigError, match="touchdown_commit_height_m"):
+        M.MissionConfig(touchdown_commit_height_m=1.0)
+
+
 def test_final_holds_altitude_until_over_the_site():
     r = Scenario()
     r.to_phase(M.FINAL)
