@@ -133,7 +133,6 @@ class TrialResult:
     rates_hz: dict[str, dict[str, float]]  # per service, from its last health message
     out_dir: str
     ground_lock: dict[str, dict[str, int]] = field(default_factory=dict)  # its counters (vision, flight)
-    touchdown_holds: int = 0  # the touchdown paused off the site (flight's counter)
 
     def summary(self) -> str:
         if self.outcome != "landed" or self.dist_to_chosen_m is None:
@@ -511,8 +510,7 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
         any_safe_site_exists=bool(safemap.safe.any()), aborts=aborts, duration_s=round(duration, 1), drops=drops,
         rates_hz={k: {t: round(v, 2) for t, v in h.rates_hz.items()} for k, h in health.items()}, out_dir=str(out),
         ground_lock={k: {c: n for c, n in h.counters.items() if c.startswith("ground_lock")}
-                     for k, h in health.items() if k in ("vision", "flight")},
-        touchdown_holds=int(health["flight"].counters.get("touchdown_holds", 0)) if "flight" in health else 0)
+                     for k, h in health.items() if k in ("vision", "flight")})
 
 
 def _picture(out: Path, opts: TrialOptions, w: _Watch, res: TrialResult, px_per_m: float = 4.0, half_m: float = 60.0) -> None:

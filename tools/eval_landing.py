@@ -79,9 +79,6 @@ def report(results: list[dict]) -> str:
         lines.append(f"same with the autopilot's GNSS walk over the landing taken out (the system's own error): "
                      f"mean {own.mean():.3f} m, variance {own.var():.4f} m^2, max {own.max():.3f} m; "
                      f"the walk: mean {walk.mean():.3f} m, max {walk.max():.3f} m")
-    held = [r for r in landed if r.get("touchdown_holds", 0) > 0]
-    if landed:
-        lines.append(f"touchdown paused off the site (touchdown_hold_xy_m) in {len(held)} of {len(landed)} landings")
     if dc.size:
         lines.append(f"touchdown to the safe area's centre: mean {dc.mean():.2f} m, max {dc.max():.2f} m")
     intr = [r for r in results if r.get("intrusion")]

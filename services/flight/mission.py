@@ -184,14 +184,6 @@ class MissionConfig:
     touchdown_speed_m_s: float = 0.5
     touchdown_lead_s: float = 1.0
     touchdown_timeout_s: float = 10.0
-    # Under offboard, the descent pauses (the height held) while the vehicle is more than
-    # touchdown_hold_xy_m off the site, above touchdown_commit_height_m and for at most
-    # touchdown_max_hold_s in all (touchdown_timeout_s still counts from the commit): a gust that carries the vehicle off in the last metre is waited
-    # out instead of landed in (evaluation, 1 m/s gusts: the last 0.8 m flown straight down
-    # touched 0.1-0.27 m off the site while the autopilot's own estimate saw it off)
-    touchdown_hold_xy_m: float = 0.05
-    touchdown_commit_height_m: float = 0.25
-    touchdown_max_hold_s: float = 5.0
     # The ground lock (vision/ground_lock): once over the site in FINAL and below this height,
     # vision measures the camera's motion over the ground from the images, and FINAL flies on the
     # autopilot's estimate corrected by it (the estimate walks like GNSS; over a featureless pad
@@ -318,8 +310,6 @@ class MissionConfig:
             raise MissionConfigError(f"mission.final_position: {self.final_position!r} not in {FINAL_POSITIONS}")
         if self.touchdown not in TOUCHDOWNS:
             raise MissionConfigError(f"mission.touchdown: {self.touchdown!r} not in {TOUCHDOWNS}")
-        if self.touchdown_commit_height_m > self.land_handover_height_m:
-            raise MissionConfigError("mission.touchdown_commit_height_m: must not exceed land_handover_height_m")
         if not (0 < self.touchdown_speed_m_s <= self.max_down_speed_m_s and self.touchdown_lead_s > 0):
             raise MissionConfigError("mission.touchdown_speed_m_s/touchdown_lead_s: need 0 < speed <= "
                                      "max_down_speed_m_s and a positive lead")
@@ -840,10 +830,6 @@ class Mission:
         self._lock_refused = False
         self.lock_counts: dict[str, int] = {}
         self._handover_since = 0.0
-        self._td_hold_z: float | None = None  # touchdown paused at this height (autopilot frame)
-        self._td_held_s = 0.0
-        self._td_last_s: float | None = None
-        self.touchdown_holds = 0  # touchdown pauses begun (all FINALs)
         self._landing_sent = False  # Land sent: the autopilot touches down
         self._final_blind = False
         self._odom_bad_since: float | None = None
@@ -2057,7 +2043,6 @@ class Mission:
         if dist <= final_xy_tolerance_m(h, c):
             if h <= c.land_handover_height_m:
                 self._handover, self._handover_since = True, self.now_s
-                self._td_hold_z, self._td_held_s, self._td_last_s = None, 0.0, None
                 if c.touchdown == "autopilot":
                     self._landing_sent = True
                     self._notice("info", f"handing touchdown to the autopilot at {h:.2f} m, {dist:.2f} m off")
@@ -2072,27 +2057,11 @@ class Mission:
         self._velocity(np.array([v_xy[0], v_xy[1], vz]), self._site.yaw_rad)
 
     def _touchdown_setpoint(self, p_final: np.ndarray) -> None:
-        """A position setpoint (autopilot frame) on the site, its height a lead below the vehicle,
-        or held where it is while the vehicle is off the site (touchdown_hold_xy_m)."""
+        """A position setpoint (autopilot frame) on the site, its height a lead below the vehicle."""
         c = self.cfg
         ap = self._pos()
-        site = np.asarray(self._site.position, float)
-        xy = site[:2] - (p_final[:2] - ap[:2])  # the site as the autopilot sees it
-        dist = float(np.linalg.norm(site[:2] - p_final[:2]))
-        h = float(p_final[2] - site[2])
-        dt = 0.0 if self._td_last_s is None else max(0.0, self.now_s - self._td_last_s)
-        self._td_last_s = self.now_s
-        if (dist > c.touchdown_hold_xy_m and h > c.touchdown_commit_height_m
-                and self._td_held_s < c.touchdown_max_hold_s):
-            if self._td_hold_z is None:
-                self._td_hold_z = float(ap[2])
-                self.touchdown_holds += 1
-            else:
-                self._td_held_s += dt
-            z = self._td_hold_z
-        else:
-            self._td_hold_z = None
-            z = float(ap[2]) - c.touchdown_speed_m_s * c.touchdown_lead_s
+        xy = np.asarray(self._site.position[:2], float) - (p_final[:2] - ap[:2])  # the site as the autopilot sees it
+        z = float(ap[2]) - c.touchdown_speed_m_s * c.touchdown_lead_s
         self._emit(PositionSetpoint(np.array([xy[0], xy[1], z]), yaw_rad=self._site.yaw_rad))
 
     def _step_hold(self) -> None:

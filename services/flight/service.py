@@ -206,10 +206,7 @@ class FlightService(Service):
                         self.stats.count(f"ground_lock_{k}", n - self._lock_counts.get(k, 0))
                 self._lock_counts = dict(self.mission.lock_counts)
         if now >= self._next_tick:
-            holds = self.mission.touchdown_holds
             self._dispatch(self.mission.handle(mi.Tick(now)))
-            if self.mission.touchdown_holds > holds:  # the touchdown paused off the site
-                self.stats.count("touchdown_holds", self.mission.touchdown_holds - holds)
             self._next_tick = now + 1.0 / self.config.tick_hz
         if now >= self._next_state:
             self._publish_state()
