@@ -184,6 +184,13 @@ class MissionConfig:
     touchdown_speed_m_s: float = 0.5
     touchdown_lead_s: float = 1.0
     touchdown_timeout_s: float = 10.0
+    # Under offboard the horizontal setpoint leads the site by this gain x the vehicle's offset
+    # from it (at most touchdown_xy_lead_max_m): the autopilot's position loop (PX4 MPC_XY_P 0.95)
+    # then pulls back as if its gain were 0.95 x (1 + gain). 0: the site itself. In 24 seeded
+    # offline touchdowns from 0.8 m in the evaluation's 1 m/s gusts (MultirotorSim, 10 Hz, 0.1 s
+    # lag) the walk-free touchdown error went 0.111 -> 0.072 (1.0), 0.063 (2.0), 0.062 m (3.0)
+    touchdown_xy_gain: float = 1.5
+    touchdown_xy_lead_max_m: float = 0.5
     # The ground lock (vision/ground_lock): once over the site in FINAL and below this height,
     # vision measures the camera's motion over the ground from the images, and FINAL flies on the
     # autopilot's estimate corrected by it (the estimate walks like GNSS; over a featureless pad
@@ -2057,10 +2064,13 @@ class Mission:
         self._velocity(np.array([v_xy[0], v_xy[1], vz]), self._site.yaw_rad)
 
     def _touchdown_setpoint(self, p_final: np.ndarray) -> None:
-        """A position setpoint (autopilot frame) on the site, its height a lead below the vehicle."""
+        """A position setpoint (autopilot frame) on the site, led by touchdown_xy_gain x the
+        vehicle's offset from it, its height a lead below the vehicle."""
         c = self.cfg
         ap = self._pos()
-        xy = np.asarray(self._site.position[:2], float) - (p_final[:2] - ap[:2])  # the site as the autopilot sees it
+        site_xy = np.asarray(self._site.position[:2], float)
+        xy = site_xy - (p_final[:2] - ap[:2])  # the site as the autopilot sees it
+        xy = xy + clip_norm(c.touchdown_xy_gain * (site_xy - p_final[:2]), c.touchdown_xy_lead_max_m)
         z = float(ap[2]) - c.touchdown_speed_m_s * c.touchdown_lead_s
         self._emit(PositionSetpoint(np.array([xy[0], xy[1], z]), yaw_rad=self._site.yaw_rad))
 

@@ -30,6 +30,10 @@ class KinematicVehicle:
     target: np.ndarray | None = None
     speed_m_s: float = 5.0
     ground_z: float = 0.0
+    # position mode as an autopilot's first-order loop (1/s; None: there within a tick, at speed_m_s),
+    # held push_m off the setpoint (a steady wind against a loop of finite stiffness)
+    pos_gain: float | None = None
+    push_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
 
     def apply(self, cmds) -> None:
         for c in cmds:
@@ -56,7 +60,12 @@ class KinematicVehicle:
     def step(self, dt: float) -> None:
         if not self.armed:
             return
-        if self.mode in ("takeoff", "position"):
+        if self.mode == "position" and self.pos_gain is not None:
+            self.vel = self.pos_gain * (self.target + self.push_m - self.pos)
+            n = float(np.linalg.norm(self.vel))
+            if n > self.speed_m_s:
+                self.vel *= self.speed_m_s / n
+        elif self.mode in ("takeoff", "position"):
             d = self.target - self.pos
             n = float(np.linalg.norm(d))
             self.vel = d / n * min(self.speed_m_s, n / dt) if n > 1e-9 else np.zeros(3)
@@ -1016,6 +1025,7 @@ def test_touchdown_under_offboard_keeps_steering_to_the_ground(touchdown):
     while not r.mission._handover:
         r.tick()
         assert r.phase == M.FINAL and r.t < 300, r.mission.reason
+    r.vehicle.pos_gain = 0.95  # from here at an autopilot's pace
     # committed 0.8 m up: now the site is refined 6 cm west (the handover tolerance allows 8 cm)
     r.publish_sites = False
     site_at_commit = r.mission._site.position.copy()
@@ -1046,6 +1056,37 @@ def test_touchdown_under_offboard_falls_back_to_land_without_a_touchdown():
         M.MissionConfig(touchdown="drop")
     with pytest.raises(M.MissionConfigError, match="touchdown_speed_m_s"):
         M.MissionConfig(touchdown_speed_m_s=0.0)
+
+
+def _commit_with_autopilot_loop(r, push_m=(0.0, 0.0, 0.0)):
+    """FINAL to the commit to touch down; from there the vehicle moves like an autopilot's
+    position loop (PX4 MPC_XY_P 0.95 1/s), held ``push_m`` off its setpoint."""
+    r.to_phase(M.FINAL)
+    r.run_until(lambda r: r.mission._handover, max_s=300, what="commit")
+    r.vehicle.pos_gain, r.vehicle.push_m = 0.95, np.asarray(push_m, float)
+
+
+@pytest.mark.parametrize("gain", [0.0, 1.5, 3.0])
+def test_touchdown_setpoint_leads_the_site_against_a_push(gain):
+    # a steady 0.15 m push off the setpoint: led by gain x the offset, the vehicle touches down
+    # 0.15 / (1 + gain) off the site (0.15 m with the site itself as the setpoint)
+    # (a slow touchdown, 0.1 m/s, so the loop settles against the push before the ground)
+    r = Scenario(M.MissionConfig(**FAST, touchdown_xy_gain=gain, touchdown_speed_m_s=0.1),
+                 odom_offset=(3.0, -2.0, 0.5))
+    _commit_with_autopilot_loop(r, push_m=(0.15, 0.0, 0.0))
+    r.run_until(lambda r: r.phase in (M.LANDED, M.DISARMED), max_s=20, what="touchdown")
+    off = r.vehicle.pos[:2] + r.odom_offset[:2] - r.mission._site.position[:2]
+    assert off[0] == pytest.approx(0.15 / (1 + gain), abs=0.01) and abs(off[1]) < 0.01, off
+    assert not r.of(M.Land)
+
+
+def test_touchdown_lead_is_capped():
+    r = Scenario(M.MissionConfig(**FAST, touchdown_xy_gain=3.0, touchdown_xy_lead_max_m=0.2))
+    r.to_phase(M.FINAL)
+    r.run_until(lambda r: r.mission._handover, max_s=300, what="commit")
+    r.mission._site = dataclasses.replace(r.mission._site, position=r.mission._site.position + [0.5, 0, 0])
+    sp = r.of(M.PositionSetpoint, r.tick())[-1]
+    assert sp.p_map[0] - (r.target[0] + 0.5) == pytest.approx(0.2, abs=0.01), "0.5 m x 3 capped at 0.2 m"
 
 
 def test_final_holds_altitude_until_over_the_site():
