@@ -696,6 +696,15 @@ def final_xy_tolerance_m(height_m: float, cfg: MissionConfig) -> float:
     return cfg.land_xy_tolerance_m + a * (cfg.final_xy_tolerance_m - cfg.land_xy_tolerance_m)
 
 
+def touchdown_setpoint(site_xy: np.ndarray, vehicle: np.ndarray, cfg: MissionConfig) -> np.ndarray:
+    """The touchdown's position setpoint (3,) in the autopilot's frame: over the site ``site_xy``
+    (2,), led by touchdown_xy_gain x the vehicle's offset from it (capped), its height
+    touchdown_lead_s x touchdown_speed_m_s below the vehicle ``vehicle`` (3,)."""
+    site_xy = np.asarray(site_xy, float)
+    xy = site_xy + clip_norm(cfg.touchdown_xy_gain * (site_xy - vehicle[:2]), cfg.touchdown_xy_lead_max_m)
+    return np.array([xy[0], xy[1], float(vehicle[2]) - cfg.touchdown_speed_m_s * cfg.touchdown_lead_s])
+
+
 def descent_speed_m_s(height_m: float, cfg: MissionConfig) -> float:
     """Descent speed (m/s, positive down) at ``height_m`` above the site: fast high up, slow
     near the ground, linear in between."""
@@ -2068,11 +2077,8 @@ class Mission:
         vehicle's offset from it, its height a lead below the vehicle."""
         c = self.cfg
         ap = self._pos()
-        site_xy = np.asarray(self._site.position[:2], float)
-        xy = site_xy - (p_final[:2] - ap[:2])  # the site as the autopilot sees it
-        xy = xy + clip_norm(c.touchdown_xy_gain * (site_xy - p_final[:2]), c.touchdown_xy_lead_max_m)
-        z = float(ap[2]) - c.touchdown_speed_m_s * c.touchdown_lead_s
-        self._emit(PositionSetpoint(np.array([xy[0], xy[1], z]), yaw_rad=self._site.yaw_rad))
+        site_ap = np.asarray(self._site.position[:2], float) - (p_final[:2] - ap[:2])  # as the autopilot sees it
+        self._emit(PositionSetpoint(touchdown_setpoint(site_ap, ap, c), yaw_rad=self._site.yaw_rad))
 
     def _step_hold(self) -> None:
         # the autopilot holds (Hold sent on entry); a hold for a link that came back ends once
