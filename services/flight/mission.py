@@ -194,11 +194,12 @@ class MissionConfig:
     # The ground lock (vision/ground_lock): once over the site in FINAL and below this height,
     # vision measures the camera's motion over the ground from the images, and FINAL flies on the
     # autopilot's estimate corrected by it (the estimate walks like GNSS; over a featureless pad
-    # nothing else sees it). 0: off, the default for now: on 12 clean evaluation trials it took
-    # 0.02 m off the mean touchdown (0.091 vs 0.109 m), but its later settings were tuned on a
-    # starved host, and there the telemetry's attitude reached vision 0.12 s late against the
-    # images' clock (0.56 deg rms, 5 cm on the ground from 5 m; BENCHMARKS.md, session 15), not
-    # yet measured on a clean one. The correction is refused (and the
+    # nothing else sees it). 0: off, the default: on 12 clean evaluation trials (session 15) it
+    # took 0.02 m off the mean touchdown (0.091 vs 0.109 m), but on 9 more with the touchdown's
+    # lead (session 16) it added 0.017 m (0.128 vs 0.111 m): its correction wandered 5-9 cm from
+    # the walk in some landings (chains restarted, heights mismatched). The attitude it rectifies
+    # with is on time (a clean recorded flight: 0.014 deg rms against the truth at the images'
+    # stamps, no lag; session 15's 0.12 s was a starved host's). The correction is refused (and the
     # lock dropped) beyond ground_lock_max_correction_m; frames from below
     # ground_lock_min_height_m are not used.
     ground_lock_max_height_m: float = 0.0
