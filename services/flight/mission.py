@@ -188,7 +188,10 @@ class MissionConfig:
     # from it (at most touchdown_xy_lead_max_m): the autopilot's position loop (PX4 MPC_XY_P 0.95)
     # then pulls back as if its gain were 0.95 x (1 + gain). 0: the site itself. In 24 seeded
     # offline touchdowns from 0.8 m in the evaluation's 1 m/s gusts (MultirotorSim, 10 Hz, 0.1 s
-    # lag) the walk-free touchdown error went 0.111 -> 0.072 (1.0), 0.063 (2.0), 0.062 m (3.0)
+    # lag) the walk-free touchdown error went 0.111 -> 0.071 (1), 0.067 (1.5), 0.066 m (2)
+    # (tools/bench/bench_touchdown.py). It assumes the autopilot's loop is slow against the
+    # mission's 10 Hz: a vehicle that reached each setpoint within a tick would oscillate at a gain
+    # over 1, so lower it for an autopilot tuned much stiffer than MPC_XY_P ~1
     touchdown_xy_gain: float = 1.5
     touchdown_xy_lead_max_m: float = 0.5
     # The ground lock (vision/ground_lock): once over the site in FINAL and below this height,
