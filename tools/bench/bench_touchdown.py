@@ -18,12 +18,12 @@ import argparse
 import dataclasses
 import json
 import math
-import platform
 import sys
 
 import numpy as np
 
 from services.flight.mission import MissionConfig, touchdown_setpoint
+from tools.bench.eval_sites import machine
 from tools.sim.vehicle import MultirotorSim, Setpoint, WindModel
 
 WIND_MEAN, GUST_STD, GUST_TAU = (2.0, -1.0, 0.0), 1.0, 2.0
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     rows = []
     out = sys.stdout.write
-    out(f"# {platform.processor() or platform.machine()}, {a.seeds} seeds, wind {WIND_MEAN} m/s "
+    out(f"# {machine()}; {a.seeds} seeds, wind {WIND_MEAN} m/s "
           f"+ gusts {GUST_STD} m/s std\n")
     out("| touchdown_xy_gain | walk-free mean | walk-free p90 | as is mean | time (s) |\n|---|---|---|---|---|\n")
     for g in a.gains:
