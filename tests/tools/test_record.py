@@ -130,7 +130,7 @@ def test_recording_holds_bytes_types_schemas_and_times(recording):
         reader = make_reader(f)
         rows = list(reader.iter_messages(log_time_order=False))
         summary = reader.get_summary()
-    assert [(c.topic, m.data) for _, c, m in rows] == sent, "recorded bytes or order differ from what was sent"
+    _assert_in_order([(c.topic, m.data) for _, c, m in rows], sent, [_stamp(d) for _, d in sent], "recording")
     tags = {"imu_batch", "point_cloud", "flight_state", "candidates", "odometry"}
     assert {s.name for s in summary.schemas.values()} == tags
     for s in summary.schemas.values():
@@ -153,6 +153,32 @@ def test_recording_holds_bytes_types_schemas_and_times(recording):
     assert np.median(err) < 0.01 and err.max() < 0.06, f"recorded gaps off by {np.median(err):.3f} s median, {err.max():.3f} s max"
 
 
+def _assert_in_order(got: list[tuple[str, bytes]], want: list[tuple[str, bytes]], times_ns: list[int],
+                     what: str) -> np.ndarray:
+    """got holds exactly the messages of want, each key's in want's order; two messages on
+    different keys may swap only when want's times put them within TIMING_TOL_S. Zenoh orders
+    each link, and fresh-clone CI under the full suite once saw a 5 ms-apart odometry and IMU
+    pair on two keys arrive swapped (not reproduced in 12 quiet runs). Returns got's index into
+    want per message."""
+    where = {item: i for i, item in enumerate(want)}
+    assert len(where) == len(want), "test stream messages must be distinct"
+    idx = np.array([where.get(item, -1) for item in got])
+    missing = sorted(set(range(len(want))) - set(idx.tolist()))
+    assert len(got) == len(want) and not missing and (idx >= 0).all(), (
+        f"{what}: {len(got)} messages for {len(want)}; missing {missing}, unknown {int((idx < 0).sum())}")
+    for key in {k for k, _ in want}:
+        mine = idx[[k == key for k, _ in got]]
+        assert (np.diff(mine) > 0).all(), f"{what}: {key} out of order: {mine.tolist()}"
+    t = np.asarray(times_ns, dtype=np.int64)
+    for a in range(len(idx)):
+        for b in range(a + 1, len(idx)):
+            if idx[a] > idx[b]:
+                gap_s = (t[idx[a]] - t[idx[b]]) / 1e9
+                assert gap_s <= TIMING_TOL_S, (
+                    f"{what}: message {idx[a]} arrived before message {idx[b]}, which preceded it by {gap_s * 1e3:.0f} ms")
+    return idx
+
+
 def _replay_into(client_settings, path: Path, **kw) -> tuple[list[tuple[str, bytes, float]], record.ReplayStats]:
     with open_session(client_settings) as player, open_session(client_settings) as listener:
         sink = Sink(listener)
@@ -171,9 +197,12 @@ def test_replay_keeps_bytes_and_timing(client_settings, recording, rate):
     path, sent = recording
     got, stats = _replay_into(client_settings, path, rate=rate)
     assert stats.messages == len(sent) and stats.loops == 1
-    assert [(k, d) for k, d, _ in got] == sent, "replayed bytes or order differ from the recording"
-    rec_t = np.array([m.log_time_ns for m in _recorded(path)]) / 1e9
-    arr_t = np.array([t for _, _, t in got])
+    rec = _recorded(path)
+    idx = _assert_in_order([(k, d) for k, d, _ in got], [(m.key, m.data) for m in rec],
+                           [m.log_time_ns for m in rec], f"replay at {rate}x")
+    rec_t = np.array([m.log_time_ns for m in rec]) / 1e9
+    arr_t = np.empty(len(got))
+    arr_t[idx] = [t for _, _, t in got]  # arrival times in the recording's order
     err = np.abs(np.diff(arr_t) - np.diff(rec_t) / rate)
     # the median holds the replay's pacing; one gap may take a scheduling hiccup on a shared
     # 2-core machine (fresh-clone CI saw 74 ms on the first gap at 4x)
