@@ -42,6 +42,7 @@ from shared_schema.keys import (
     VISION_MASK,
 )
 
+from .closelook import CloseLook, CloseLookConfig
 from .fusion import SemanticVoxelMap, label_points
 from .hazards import HazardConfig, SiteWatch
 from .lio.pipeline import LioConfig, LioPipeline
@@ -192,6 +193,33 @@ class SnapshotSettings(StrictModel):
     max_points: int = Field(30_000, ge=100)
 
 
+class CloseLookSettings(StrictModel):
+    """The chosen site judged from the descent's own sweeps (closelook.py): from the mapping
+    altitude the map does not show 5-15 cm rocks (BENCHMARKS.md, session 17)."""
+
+    enabled: bool = True
+    min_height_m: float = Field(1.5, ge=0)  # above the site; sweeps in this band are judged
+    max_height_m: float = Field(4.5, gt=0)
+    radius_m: float | None = Field(None, gt=0)  # None: the search's candidate radius
+    band_m: float = Field(0.3, gt=0)
+    cell_m: float = Field(0.1, gt=0)
+    min_cell_points: int = Field(16, ge=1)  # a cell is observed with this many returns
+    min_coverage: float = Field(0.5, gt=0, le=1.0)
+    bump_height_m: float = Field(0.045, gt=0)  # this far off the sweep's plane ...
+    bump_min_cells: int = Field(2, ge=1)  # ... in this many cells: rough, the re-test fails
+    window_sweeps: int = Field(5, ge=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> CloseLookSettings:
+        self.core(1.0)  # CloseLookConfig's own checks (height band order), at load
+        return self
+
+    def core(self, candidate_radius_m: float) -> CloseLookConfig:
+        d = self.model_dump()
+        d["radius_m"] = candidate_radius_m if self.radius_m is None else self.radius_m
+        return CloseLookConfig(**d)
+
+
 class MappingConfig(ServiceConfig):
     calibration: str | None = None  # TOML (deploy/calibration); None: identity extrinsics
     lio: LioSettings = Field(default_factory=LioSettings)
@@ -199,6 +227,7 @@ class MappingConfig(ServiceConfig):
     sites: SitesSettings = Field(default_factory=SitesSettings)
     snapshot: SnapshotSettings = Field(default_factory=SnapshotSettings)
     hazards: HazardSettings = Field(default_factory=HazardSettings)
+    close_look: CloseLookSettings = Field(default_factory=CloseLookSettings)
 
 
 
@@ -294,6 +323,7 @@ class MappingService(Service):
         self.calib = load_calibration(cfg.calibration) if cfg.calibration else Calibration()
         self.T_body_camera = self.calib.matrix("T_body_camera")
         self.site_config = SiteSearchConfig.from_dict(dict(cfg.sites.search))
+        self.close_look = CloseLook(cfg.close_look.core(self.site_config.candidate_radius_m))
         self.lio = LioPipeline(self._lio_config())
         self.semantic = SemanticVoxelMap(cfg.fusion.voxel_size_m, max_voxels=cfg.fusion.max_voxels)
         self.poses = PoseHistory()
@@ -370,6 +400,7 @@ class MappingService(Service):
         self.semantic = SemanticVoxelMap(self.config.fusion.voxel_size_m, max_voxels=self.config.fusion.max_voxels)
         self._watch = None
         self._lingering = []
+        self.close_look.reset()
         self._map_gen += 1
         self.stats.count("map_resets")
 
@@ -446,6 +477,7 @@ class MappingService(Service):
             self.semantic = SemanticVoxelMap(self.config.fusion.voxel_size_m, max_voxels=self.config.fusion.max_voxels)
             self._watch = None
             self._lingering = []
+            self.close_look.reset()
             self.stats.count("site_map_dropped_lio_rebuilt")
             self._map_gen += 1
             log.warning("LIO map rebuilt after refused registrations: site map dropped")
@@ -457,6 +489,24 @@ class MappingService(Service):
             return
         labels = self._fuse(res.points_map, res.T_map_body, int(res.stamp_ns))
         self._watch_site(res.points_map, labels, res.T_map_body[:3, 3], int(res.stamp_ns))
+        self._look(res.points_map, res.T_map_body[:3, 3])
+
+    def _look(self, points_map: np.ndarray, vehicle_xyz: np.ndarray) -> None:
+        """The close look at the site flight is descending onto (closelook.py), per sweep."""
+        target = self._target() if self.config.close_look.enabled else None
+        if target is None or self._phase() != "FINAL":
+            return
+        before = self.close_look.verdict_for(target[0])
+        v = self.close_look.add_sweep(points_map, vehicle_xyz, target[0])
+        self.stats.set("close_look_coverage_pct", int(round(100 * v.coverage)))
+        if before is not None and before.state == v.state:
+            return
+        if v.state == "rough":
+            self.stats.count("close_look_rough")
+            log.warning("site at %s: %s", np.round(target[0], 2).tolist(), v.describe())
+        elif v.state == "smooth" and (before is None or before.state == "unseen"):
+            self.stats.count("close_look_smooth")
+            log.info("site at %s: %s", np.round(target[0], 2).tolist(), v.describe())
 
     def _watch_site(self, points_map: np.ndarray, labels: np.ndarray, vehicle_xyz: np.ndarray, stamp_ns: int) -> None:
         h = self.config.hazards
@@ -603,6 +653,9 @@ class MappingService(Service):
                 if gen is not None and gen != self._map_gen:
                     self.stats.count("site_search_of_dropped_map")
                     return
+                look = None if target is None else self.close_look.verdict_for(target[0])
+                if look is not None and look.state == "rough":  # the map's re-test cannot see it
+                    res.target, res.target_reason = None, look.describe()
                 self.last_sites = sites_message(res, time.time_ns(), map_stamp_ns,
                                                 None if target is None else target[0], points=pts,
                                                 from_m=centre, corridor=self.config.sites.corridor())
