@@ -42,10 +42,10 @@ class CloseLookConfig:
     band_m: float = 0.3  # points within this of the site's height (not the vehicle, not a wall)
     plane_inlier_m: float = 0.03  # the per-sweep plane is refitted on points this close to it
     cell_m: float = 0.1
-    min_cell_points: int = 8
+    min_cell_points: int = 16
     min_coverage: float = 0.5
     bump_height_m: float = 0.045
-    bump_min_cells: int = 2
+    bump_min_cells: int = 4
     window_sweeps: int = 5
     same_site_m: float = 0.5  # a target that moves further is a new site: the look starts over
 
@@ -123,16 +123,20 @@ class CloseLook:
 
     def __init__(self, cfg: CloseLookConfig | None = None) -> None:
         self.cfg = cfg or CloseLookConfig()
+        self.reset()
+
+    def reset(self) -> None:
         self._site: np.ndarray | None = None
         self._window: list[np.ndarray] = []
         self._rough: CloseLookVerdict | None = None
         self.verdict = CloseLookVerdict("unseen", 0, float("nan"), 0.0, 0)
-
-    def reset(self) -> None:
-        self._site = None
-        self._window = []
-        self._rough = None
-        self.verdict = CloseLookVerdict("unseen", 0, float("nan"), 0.0, 0)
+        # over the whole look at this site (for the log and the evaluation): the most cells over
+        # the limit and the largest cell residual of any window, the sweeps judged, and whether the
+        # vehicle has gone on below the band after judging some
+        self.peak_cells = 0
+        self.peak_residual_m = 0.0
+        self.judged = 0
+        self.finished = False
 
     def _follow(self, site_xyz: np.ndarray) -> None:
         if self._site is None or float(np.linalg.norm(site_xyz[:2] - self._site[:2])) > self.cfg.same_site_m:
@@ -146,11 +150,17 @@ class CloseLook:
             return self.verdict
         self._follow(site)
         h = float(vehicle_xyz[2] - site[2])
+        if h < self.cfg.min_height_m and self.judged:
+            self.finished = True
         if self.cfg.min_height_m <= h <= self.cfg.max_height_m and self._rough is None:
             lev = level_sweep(points_map, site, self.cfg)
             if lev is not None:
                 self._window = (self._window + [lev])[-self.cfg.window_sweeps:]
                 self.verdict = judge(self._window, self.cfg)
+                self.judged += 1
+                self.peak_cells = max(self.peak_cells, self.verdict.bump_cells)
+                if math.isfinite(self.verdict.max_residual_m):
+                    self.peak_residual_m = max(self.peak_residual_m, self.verdict.max_residual_m)
                 if self.verdict.state == "rough":
                     self._rough = self.verdict
         return self.verdict

@@ -206,7 +206,7 @@ class CloseLookSettings(StrictModel):
     min_cell_points: int = Field(16, ge=1)  # a cell is observed with this many returns
     min_coverage: float = Field(0.5, gt=0, le=1.0)
     bump_height_m: float = Field(0.045, gt=0)  # this far off the sweep's plane ...
-    bump_min_cells: int = Field(2, ge=1)  # ... in this many cells: rough, the re-test fails
+    bump_min_cells: int = Field(4, ge=1)  # ... in this many cells: rough, the re-test fails
     window_sweeps: int = Field(5, ge=1)
 
     @model_validator(mode="after")
@@ -496,9 +496,14 @@ class MappingService(Service):
         target = self._target() if self.config.close_look.enabled else None
         if target is None or self._phase() != "FINAL":
             return
-        before = self.close_look.verdict_for(target[0])
-        v = self.close_look.add_sweep(points_map, vehicle_xyz, target[0])
+        look = self.close_look
+        before, was_finished = look.verdict_for(target[0]), look.finished
+        v = look.add_sweep(points_map, vehicle_xyz, target[0])
         self.stats.set("close_look_coverage_pct", int(round(100 * v.coverage)))
+        if look.finished and not was_finished:
+            log.info("site at %s: close look done, %s: at most %d cells over the bump limit, largest %.3f m, "
+                     "%d sweeps judged", np.round(target[0], 2).tolist(), v.state, look.peak_cells,
+                     look.peak_residual_m, look.judged)
         if before is not None and before.state == v.state:
             return
         if v.state == "rough":

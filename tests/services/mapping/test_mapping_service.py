@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "lio"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import ground_synth  # noqa: E402
 import lio_synth as synth  # noqa: E402
 
 from services.mapping.lio import LioPipeline  # noqa: E402
@@ -156,12 +158,28 @@ def test_descent_gives_odometry_map_and_a_site(mapping, client_settings):
         assert abs(ls.target.position_m[2] - best.position_m[2]) < 0.1 and ls.target.class_id == PAVED
         ls = retest(best.position_m, GRASS)  # no grass in this map
         assert ls.target is None and ls.target_reason == "too_few_points"
+        # the close look (closelook.py): a rock under the site in the FINAL sweeps from 3 m fails
+        # the re-test, though the map from higher up passes it
+        site = np.asarray(best.position_m, float)
+        fs = m.FlightState(time.time_ns(), "FINAL", "SELECT", "test", 1.0, 10.0, site, target_class_id=PAVED)
+        deadline = time.monotonic() + 5
+        while mapping._phase() != "FINAL" and time.monotonic() < deadline:
+            pub_state.put(fs)
+            time.sleep(0.05)
+        rng = np.random.default_rng(0)
+        for h in (3.2, 3.1, 3.0):
+            pts, sensor = ground_synth.ring_sweep(site, h, rng, rock=(site[0] + 0.4, site[1], 0.1, 0.25))
+            mapping._look(pts, sensor)  # as _process does with each registered sweep
+        assert mapping.stats.snapshot()[0].get("close_look_rough") == 1
+        ls = retest(best.position_m, PAVED)
+        assert ls.target is None and ls.target_reason.startswith("close look rough"), ls.target_reason
         # reset on operator command
         s.put(keys.gcs_command("reset_map"), m.OperatorCommand(time.time_ns(), "reset_map", "test", 1).encode())
         deadline = time.monotonic() + 5
         while mapping.stats.snapshot()[0].get("map_resets", 0) < 1 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert mapping.stats.snapshot()[0].get("map_resets") == 1
+        assert mapping.close_look.verdict_for(site) is None, "the close look outlived the map it was in"
 
 
 def test_the_closest_fused_view_comes_from_the_masks_model_unless_configured():
