@@ -498,7 +498,11 @@ class MappingService(Service):
             return
         look = self.close_look
         before, was_finished = look.verdict_for(target[0]), look.finished
-        v = look.add_sweep(points_map, vehicle_xyz, target[0])
+        try:
+            v = look.add_sweep(points_map, vehicle_xyz, target[0])
+        except Exception as e:  # a look that fails is reported; the sweep is fused already
+            self.stats.drop("close_look_error", repr(e))
+            return
         self.stats.set("close_look_coverage_pct", int(round(100 * v.coverage)))
         if look.finished and not was_finished:
             log.info("site at %s: close look done, %s: at most %d cells over the bump limit, largest %.3f m, "
