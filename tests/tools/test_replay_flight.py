@@ -28,7 +28,7 @@ from services.runtime.config import load_config
 from services.vision.service import VisionConfig, VisionService
 from shared_schema import Keys, decode_as
 from shared_schema import messages as m
-from shared_schema.keys import FLIGHT_STATE, MAPPING_SITES
+from shared_schema.keys import CAMERA_IMAGE, FLIGHT_STATE, IMU, LIDAR_POINTS, MAPPING_SITES
 from tools.closed_loop import TrialOptions, run_trial
 from tools.record import read_messages, replay, resolve_keys
 
@@ -60,10 +60,13 @@ def test_replayed_sensors_through_vision_and_mapping_choose_the_flights_site(tmp
     # one pass over the recording: the replayed keys' log times and the FINAL FlightStates
     state_key = keys.topic(FLIGHT_STATE)
     replayed = resolve_keys(REPLAYED, "uav1")
-    times, finals = [], []
+    times, finals, per_key, imu_samples = [], [], {}, []
     for r in read_messages(rec, [*replayed, state_key]):
         if r.key != state_key:
             times.append(r.log_time_ns)
+            per_key.setdefault(r.key, []).append(r.log_time_ns)
+            if r.key == keys.topic(IMU):
+                imu_samples.append((r.log_time_ns, decode_as(m.ImuBatch, r.data).stamp_ns.shape[0]))
         elif (msg := decode_as(m.FlightState, r.data)).phase == "FINAL" and msg.target_m is not None:
             finals.append((r.log_time_ns, msg))
     assert finals, "the recording holds no FINAL FlightState with a target"
@@ -86,7 +89,15 @@ def test_replayed_sensors_through_vision_and_mapping_choose_the_flights_site(tmp
         _stop(mapping, tm)
     got = [ls for ls in sites.drain() if ls.sites]
     sent = sum(1 for t in times if t <= chosen_log_ns)
-    assert stats.messages == sent and sent > 30 * until_s, (stats, sent)
+    assert stats.messages == sent, (stats, sent)
+    # a flight's whole sensor stream was recorded: sweeps and frames at least at half their 10 Hz,
+    # IMU samples at 3/4 of 200 Hz (counted by sample: a starved simulator sends fewer, larger
+    # batches; fresh-clone CI once recorded 22.6 messages/s where a quiet host records ~45)
+    upto = {k: sum(1 for t in v if t <= chosen_log_ns) for k, v in per_key.items()}
+    for topic in (LIDAR_POINTS, CAMERA_IMAGE):
+        assert upto.get(keys.topic(topic), 0) > 5 * until_s, (topic.suffix, upto, until_s)
+    n_imu = sum(n for t, n in imu_samples if t <= chosen_log_ns)
+    assert n_imu > 150 * until_s, (n_imu, until_s)
     assert got, f"the replayed mapping published no landing site (vision {vision.stats.snapshot()})"
     best = got[-1].sites[0]
     assert best.class_id == chosen.target_class_id, (
