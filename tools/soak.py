@@ -6,15 +6,17 @@ The router, the simulator, vision, mapping and flight run as processes (tools.cl
 vehicle takes off and flies a long search pattern at search altitude for the whole run (no
 candidate is ever big enough), so every service keeps working: the simulator renders, vision
 segments every frame, mapping registers every sweep and searches sites, flight streams
-setpoints. Every `--sample-s` the tool reads each process's resident memory (/proc/PID/status)
-and the last health message of each service.
+setpoints. Every `--sample-s` the tool reads each process's resident memory (/proc/PID/smaps),
+its CPU time (/proc/PID/stat, children included) and the last health message of each service.
 
 Verdict, after the warm-up:
 - memory: each process's RSS at the end within 5% of its RSS at the end of the warm-up;
 - drops: none beyond the newest-frame policy (POLICY_DROPS: a frame or sweep replaced by a
   newer one before it was processed, and the LiDAR points the range filter removes);
 - rates: per service topic, the median and the spread (min, max, coefficient of variation) of
-  the health rates sampled after the warm-up.
+  the health rates sampled after the warm-up;
+- CPU: each process's mean share of one core over the window (what each service costs, and
+  whether the host had any left: the cores' sum against os.cpu_count()).
 Writes `<out>/soak.json` and prints a markdown summary (BENCHMARKS.md). Exit 0 when memory and
 drops pass, 1 otherwise.
 """
@@ -83,6 +85,25 @@ def memory_bytes(pid: int) -> dict[str, int] | None:
     return out
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time (s) of a process, all its threads, from /proc/PID/stat; None when
+    it is gone."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = text.rsplit(")", 1)[1].split()  # after "pid (comm)": state is field 3, utime 14, stime 15
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def process_tree_cpu(pid: int) -> float | None:
+    """`cpu_seconds` of a process and its (living) children, summed."""
+    own = cpu_seconds(pid)
+    if own is None:
+        return None
+    return own + sum(cpu_seconds(c) or 0.0 for c in _children(pid))
+
+
 def process_tree_memory(pid: int) -> dict[str, int] | None:
     """`memory_bytes` of a process and its children, summed."""
     own = memory_bytes(pid)
@@ -121,6 +142,7 @@ class Sampler:
             "rss": {name: None if m is None else m["rss"] for name, m in mem.items()},
             "private": {name: None if m is None else m["private"] for name, m in mem.items()},
             "shm": {name: None if m is None else m["shm"] for name, m in mem.items()},
+            "cpu_s": {name: process_tree_cpu(p.pid) for name, p in procs.items()},
             "rates": {name: dict(h.rates_hz) for name, h in health.items()},
             "drops": {name: dict(h.drops) for name, h in health.items()},
             "counters": {name: dict(h.counters) for name, h in health.items()},
@@ -194,11 +216,17 @@ def verdict(samples: list[dict[str, Any]], warmup_s: float) -> dict[str, Any]:
         h1 = [s["shm"][name] for s in tail if s.get("shm", {}).get(name) is not None]
         if h0 and h1:
             m.update(shm_start_mb=round(float(np.median(h0)) / 2**20, 1), shm_end_mb=round(float(np.median(h1)) / 2**20, 1))
+    # CPU: each process's mean share of one core over the window
+    cpu = {}
+    for name, c0 in first.get("cpu_s", {}).items():
+        c1 = last.get("cpu_s", {}).get(name)
+        if c0 is not None and c1 is not None and last["t"] > first["t"]:
+            cpu[name] = round((c1 - c0) / (last["t"] - first["t"]), 3)
     key = "private_growth" if judged_on == "private" else "growth"
     mem_ok = all(m.get(key, m["growth"]) < MEMORY_GROWTH_LIMIT for m in memory.values())
     return {"warmup_s": warmup_s, "window_s": round(last["t"] - first["t"], 1), "memory": memory,
             "memory_ok": mem_ok, "memory_judged_on": judged_on, "edge_s": round(edge_s, 1), "map_sizes": gauges, "drops": drops, "drops_beyond_policy": bad_drops, "drops_ok": not bad_drops,
-            "rates": rates}
+            "rates": rates, "cpu_cores": cpu}
 
 
 def markdown(v: dict[str, Any]) -> str:
@@ -217,6 +245,10 @@ def markdown(v: dict[str, Any]) -> str:
         lines.append("")
         lines.append(f"{name} map sizes (after warm-up -> end): "
                      + ", ".join(f"{k} {a} -> {b}" for k, (a, b) in sorted(g.items())))
+    if v.get("cpu_cores"):
+        lines += ["", f"CPU over the window, cores (of {os.cpu_count()}): "
+                  + ", ".join(f"{n} {c:.2f}" for n, c in v["cpu_cores"].items())
+                  + f"; sum {sum(v['cpu_cores'].values()):.2f}"]
     lines += ["", "| service | topic | median Hz | min | max | CV |", "|---|---|---|---|---|---|"]
     for name, topics in v["rates"].items():
         for topic, r in topics.items():

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from tools.soak import POLICY_DROPS, memory_bytes, process_tree_memory, verdict
+from tools.soak import POLICY_DROPS, cpu_seconds, memory_bytes, process_tree_cpu, process_tree_memory, verdict
 
 
 def _s(t, rss, drops=None, rate=10.0):
@@ -132,3 +132,31 @@ def test_the_verdict_judges_private_memory_by_window_medians():
     from tools.soak import markdown
 
     assert "private memory, window medians" in markdown(v)
+
+
+def test_cpu_time_of_a_busy_child_counts_in_its_parents_tree():
+    import time
+
+    child = subprocess.Popen([sys.executable, "-c", "import time\nt = time.time()\nwhile time.time() - t < 30: pass"])
+    try:
+        deadline = time.monotonic() + 20
+        while (cpu_seconds(child.pid) or 0.0) < 1.0 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        busy = cpu_seconds(child.pid)
+        assert busy is not None and busy >= 1.0  # a spinning loop: about a second per second
+        # the parent's tree holds its own time and the child's (read after the child's)
+        assert process_tree_cpu(os.getpid()) >= cpu_seconds(os.getpid()) + busy - 0.05
+    finally:
+        child.kill()
+        child.wait()
+    assert cpu_seconds(child.pid) is None and process_tree_cpu(child.pid) is None
+
+
+def test_the_verdict_gives_each_processs_share_of_a_core():
+    mb = 2**20
+    samples = [dict(_s(t, {"vision": 100 * mb}), cpu_s={"vision": c, "sim": 2 * c}) for t, c in
+               ((0, 0.0), (60, 10.0), (120, 40.0), (180, 70.0))]
+    v = verdict(samples, warmup_s=60)
+    assert v["cpu_cores"] == {"vision": pytest.approx(0.5), "sim": pytest.approx(1.0)}
+    samples[-1]["cpu_s"]["sim"] = None  # gone at the end: no share
+    assert "sim" not in verdict(samples, warmup_s=60)["cpu_cores"]
