@@ -170,10 +170,12 @@ class TextureBank:
 
     # -- sampling -----------------------------------------------------------------------------
     def nearest(self, tile: np.ndarray, u: np.ndarray, v: np.ndarray, period_m: float) -> np.ndarray:
-        s = self.TILE / period_m
-        i = (np.floor(v * s).astype(np.int64)) & (self.TILE - 1)
-        j = (np.floor(u * s).astype(np.int64)) & (self.TILE - 1)
-        return tile[i, j]
+        s = np.float32(self.TILE / period_m)
+        i = np.floor(np.asarray(v, np.float32) * s).astype(np.int32) & (self.TILE - 1)
+        j = np.floor(np.asarray(u, np.float32) * s).astype(np.int32) & (self.TILE - 1)
+        i *= self.TILE
+        i += j
+        return tile.ravel()[i]
 
     def bilinear(self, tile: np.ndarray, u: np.ndarray, v: np.ndarray, period_m: float) -> np.ndarray:
         """Bilinear, wrapping lookup of a tile at world coordinates (u, v) metres (any shape)."""
@@ -184,15 +186,19 @@ class TextureBank:
 
 
 def remap_chunked(img: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int) -> np.ndarray:
-    """cv2.remap (bilinear) of a float32 image at (1,N) float32 pixel coordinates, in chunks
-    (OpenCV limits map sizes to 32767 columns)."""
+    """cv2.remap (bilinear) of a float32 image at (1,N) float32 pixel coordinates, in one call on
+    rows of 1024 (OpenCV limits map sizes to 32767 columns; the last row is padded)."""
     n = mx.shape[1]
-    out = np.empty(n, np.float32)
-    step = 32000
-    for a in range(0, n, step):
-        b = min(n, a + step)
-        out[a:b] = cv2.remap(img, mx[:, a:b], my[:, a:b], cv2.INTER_LINEAR, borderMode=border).ravel()
-    return out
+    if n == 0:
+        return np.empty(0, np.float32)
+    cols = 1024
+    rows = -(-n // cols)
+    if rows * cols != n:
+        pad = rows * cols - n
+        mx = np.concatenate([mx.ravel(), np.zeros(pad, np.float32)])
+        my = np.concatenate([my.ravel(), np.zeros(pad, np.float32)])
+    out = cv2.remap(img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=border)
+    return out.ravel()[:n]
 
 
 @functools.lru_cache(maxsize=8)
@@ -209,11 +215,15 @@ def _albedo(tb: TextureBank, p: np.ndarray, n: np.ndarray, cls: np.ndarray, mat:
     M = len(p)
     out = np.empty((M, 3), np.float32)
     horiz = np.abs(n[:, 2]) > 0.7
-    ik = np.where(inst >= 0, inst, 0) % tb.N_INST
+    ik = np.maximum(inst, 0) & (tb.N_INST - 1)  # N_INST is a power of two
     is_obj = geom != Geometry.TERRAIN
-    off = np.where(is_obj[:, None], tb.inst_offset[ik], 0.0)
-    u = np.where(horiz, p[:, 0], p[:, 0] + p[:, 1]) + off[:, 0]
-    v = np.where(horiz, p[:, 1], p[:, 2]) + off[:, 1]
+    u = np.where(horiz, p[:, 0], p[:, 0] + p[:, 1])
+    v = np.where(horiz, p[:, 1], p[:, 2])
+    obj = np.flatnonzero(is_obj)
+    if len(obj):  # objects' textures are offset per instance; terrain's are not
+        off = tb.inst_offset[ik[obj]]
+        u[obj] += off[:, 0]
+        v[obj] += off[:, 1]
     fine = tb.nearest(tb.fine, u, v, 3.0)
     med = tb.bilinear(tb.med, u, v, 20.0)
     coarse = low_freq[0]
@@ -246,9 +256,10 @@ def _albedo(tb: TextureBank, p: np.ndarray, n: np.ndarray, cls: np.ndarray, mat:
     k = grp(GRASS)
     if len(k):
         dry = np.clip(tb.dryness + 0.25 * coarse[k] + 0.12 * med[k], 0.0, 1.0)[:, None]
-        base = tb.grass_lush * (1 - dry) + tb.grass_dry * dry
-        g = 1.0 + 0.22 * fine[k] + 0.10 * med[k]
-        out[k] = base * tb.tint_03[ik[k]] * g[:, None]
+        c = tb.tint_03[ik[k]]  # a copy: scaled in place below
+        c *= tb.grass_lush + (tb.grass_dry - tb.grass_lush) * dry
+        c *= (1.0 + 0.22 * fine[k] + 0.10 * med[k])[:, None]
+        out[k] = c
     k = grp(SAND)
     if len(k):
         a = tb.sand_ripple_dir
@@ -431,6 +442,30 @@ class Camera:
         noise stream). lighting: defaults to the world scenario's [lighting]. exposure: gain.
         """
         T = np.asarray(T_map_camera, dtype=np.float64)
+        img, hits, p = self._shade(world, T, stamp_ns, lighting, exposure)
+        H, W = self.info.height, self.info.width
+        hit = hits.hit
+        depth = np.where(hit, hits.t_m * self._z_of_ray, np.inf).astype(np.float32).reshape(H, W)
+        return CameraFrame(
+            stamp_ns=int(stamp_ns),
+            rgb=img,
+            labels=hits.class_id.reshape(H, W),
+            depth_m=depth,
+            geometry=hits.geometry.reshape(H, W),
+            instance=hits.instance.reshape(H, W),
+            points_m=np.where(hit[:, None], p, np.nan).astype(np.float32).reshape(H, W, 3),
+            T_map_camera=T,
+        )
+
+    def render_rgb(self, world: SimWorld, T_map_camera: np.ndarray, stamp_ns: int = 0,
+                   lighting: LightingConfig | None = None, exposure: float = 1.0) -> np.ndarray:
+        """The (H,W,3) uint8 image of `render` alone (what the simulator publishes), without the
+        ground-truth images."""
+        return self._shade(world, np.asarray(T_map_camera, dtype=np.float64), stamp_ns, lighting, exposure)[0]
+
+    def _shade(self, world: SimWorld, T: np.ndarray, stamp_ns: int, lighting: LightingConfig | None,
+               exposure: float):
+        """(image (H,W,3) uint8, the rays' RayHits, hit points (H*W,3) float32 map)."""
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise CameraError(f"T_map_camera must be a finite 4x4, got shape {T.shape}")
         light = lighting or world.scenario.lighting
@@ -481,17 +516,7 @@ class Camera:
             off = int(stream_rng(self.seed, f"camera-{int(stamp_ns)}").integers(0, len(self._noise) - img.size))
             img += self._noise[off:off + img.size].reshape(H, W, 3)
         img = np.clip(img + 0.5, 0, 255).astype(np.uint8)
-        depth = np.where(hit, hits.t_m * self._z_of_ray, np.inf).astype(np.float32).reshape(H, W)
-        return CameraFrame(
-            stamp_ns=int(stamp_ns),
-            rgb=img,
-            labels=hits.class_id.reshape(H, W),
-            depth_m=depth,
-            geometry=hits.geometry.reshape(H, W),
-            instance=hits.instance.reshape(H, W),
-            points_m=np.where(hit[:, None], p, np.nan).astype(np.float32).reshape(H, W, 3),
-            T_map_camera=T,
-        )
+        return img, hits, p
 
 
 def _smoothstep01(x: np.ndarray) -> np.ndarray:

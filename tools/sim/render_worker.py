@@ -245,17 +245,17 @@ def render_message(kind: str, sensor, world, stamp_ns: int, sim_t_s: float, pose
     # the message carries the wall-clock stamp of that moment (SimService.stamp)
     scene_ns = int(round(sim_t_s * 1e9))
     if kind == "camera":
-        fr = sensor.render(world, poses, stamp_ns=scene_ns)
+        rgb = sensor.render_rgb(world, poses, stamp_ns=scene_ns)
         ci = sensor.info
         info = msg.CameraInfo(ci.width, ci.height, np.asarray(ci.K, float), np.asarray(ci.D, float), ci.frame_id)
         if camera_jpeg:
             import cv2
 
-            ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+            ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
             if not ok:
                 raise RuntimeError("JPEG encoding failed")
             return msg.CameraImage(stamp_ns, seq, "jpeg", None, jpg.tobytes(), info)
-        return msg.CameraImage(stamp_ns, seq, "rgb8", fr.rgb, None, info)
+        return msg.CameraImage(stamp_ns, seq, "rgb8", rgb, None, info)
     sw = sensor.render(world, poses, stamp_ns=scene_ns)
     t_off = np.round(sw.time_offset_s.astype(np.float64) * 1e9).astype(np.int32)
     return msg.PointCloud(stamp_ns, seq, sw.frame_id, sw.xyz_m.astype(np.float32), sw.intensity.astype(np.float32),

@@ -4,10 +4,14 @@
 
 A service (`alive/sim`, `health/sim`). Its main thread runs the vehicle's physics and MAVLink
 I/O in real time and samples the IMU from the true motion; the camera and the LiDAR are
-ray-cast on two render threads (Open3D releases the GIL during casts), or, with
+ray-cast on two render threads, or, with
 `render = "process"`, in a render process each (tools/sim/render_worker.py: same world, same
-seed; the main process publishes what they render), for a machine with cores to spare. Everything onboard sees
-only `sensors/**` and MAVLink; the truth goes to `sim/**`.
+seed; the main process publishes what they render), for a machine with cores to spare. Open3D's
+`cast_rays` holds the GIL for the whole cast (measured: a Python loop beside a thread casting on
+one core ran at 0.2-0.25 of its speed), so the threads and the main loop share one core's worth
+of interpreter: the physics' ground contact is tested against a cheap per-cell ceiling
+(`ground_ceiling_fn`) and casts a ray only when the gear is within reach of the ground.
+Everything onboard sees only `sensors/**` and MAVLink; the truth goes to `sim/**`.
 
 Each step of the main loop:
 1. advance the physics to now (the MAVLink server ticks it at 250 Hz and streams telemetry);
@@ -21,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -187,6 +192,26 @@ def ground_height_fn(world: SimWorld):
     return ground
 
 
+def ground_ceiling_fn(world: SimWorld):
+    """(x, y) -> an upper bound of `ground_height_fn(world)(x, y)` from the world's per-cell
+    ceiling, cheap enough for every physics step (the exact ground is a ray cast: at 250 Hz it
+    took a third of the simulator's interpreter time with the whole system running); +inf within
+    reach of a walker, whom the exact ground sees standing at its path's start (it is cast at
+    t = 0)."""
+    lo_x, lo_y = world.x0 + 1e-6, world.y0 + 1e-6
+    hi_x, hi_y = world.x0 + world.size_m - 1e-6, world.y0 + world.size_m - 1e-6
+
+    def ceiling(x, y):
+        x, y = min(max(float(x), lo_x), hi_x), min(max(float(y), lo_y), hi_y)
+        for w in world.walkers:
+            xy, _ = w.pose_at(0)
+            if math.hypot(x - float(xy[0]), y - float(xy[1])) <= w.footprint_radius_m + world.resolution_m:
+                return math.inf
+        return world.surface_ceiling_at(x, y)
+
+    return ceiling
+
+
 class SimService(Service):
     name = "sim"
     config_class = SimConfig
@@ -214,7 +239,7 @@ class SimService(Service):
 
         ground = ground_height_fn(world)
 
-        self.sim = MultirotorSim(ground, gnss=GnssNoise.perfect() if vs.gnss == "perfect" else None, wind=wind,
+        self.sim = MultirotorSim(ground, ground_ceiling=ground_ceiling_fn(world), gnss=GnssNoise.perfect() if vs.gnss == "perfect" else None, wind=wind,
                                  seed=seed + 7, initial_xy_map_m=(scn.start.x_m, scn.start.y_m),
                                  initial_yaw_rad=np.radians(scn.start.yaw_deg))
         self.truthbuf = TruthBuffer()

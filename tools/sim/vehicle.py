@@ -555,6 +555,9 @@ class MultirotorSim:
     """Multirotor with a PX4-like position controller, GNSS-like estimate, wind and ground contact.
 
     ground_height: callable (x_m, y_m) -> terrain z_m in map frame.
+    ground_ceiling: optional callable (x_m, y_m) -> an upper bound of ground_height there; a step
+        in the air whose gear is above it skips the exact ground_height (the contact test's
+        answer is the same).
     initial_xy_map_m: shape (2,), m, map; the vehicle starts at rest on the ground there.
     initial_yaw_rad: map yaw (from east, CCW).
     seed: an int or a ``numpy.random.Generator`` for the estimator noise (the wind has its own).
@@ -570,10 +573,12 @@ class MultirotorSim:
         seed: int | np.random.Generator = 0,
         initial_xy_map_m=(0.0, 0.0),
         initial_yaw_rad: float = 0.0,
+        ground_ceiling: GroundHeightFn | None = None,
     ) -> None:
         self.params = params or MultirotorParams()
         self.gains = gains or ControllerGains()
         self.ground_height = ground_height
+        self.ground_ceiling = ground_ceiling
         self.wind = wind if wind is not None else _NoWind()
         self._rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         self.estimator = GnssLikeEstimator(gnss or GnssNoise(), self._rng)
@@ -749,6 +754,9 @@ class MultirotorSim:
         self.pos = self.pos + self.vel * dt_s
         self._ground_contact_s = 0.0
         # Contact?
+        if (self.ground_ceiling is not None
+                and self.pos[2] - p.gear_height_m > self.ground_ceiling(float(self.pos[0]), float(self.pos[1]))):
+            return  # nothing under the vehicle reaches the gear
         gz = self._ground_z(self.pos[0], self.pos[1])
         if self.pos[2] - p.gear_height_m <= gz:
             ev = TouchdownEvent(

@@ -1233,6 +1233,33 @@ class SimWorld:
         z = np.where(h.hit, top - h.t_m.astype(np.float64), np.nan)
         return z.reshape(x.shape), h.class_id.reshape(x.shape)
 
+    def surface_ceiling(self) -> np.ndarray:
+        """(n, n) float32 per terrain cell (rows y, columns x): an upper bound of `surface_at`
+        anywhere in the cell, walkers aside (the highest corner of the cell's two triangles, and
+        the top of every object whose footprint's box, one cell wider, touches it), 1 cm over for
+        the ray's rounding. Built once, on first use (objects are all placed by then)."""
+        if getattr(self, "_ceiling", None) is None:
+            H, n, r = self.heights, self.n, self.resolution_m
+            c = np.maximum(np.maximum(H[:-1, :-1], H[:-1, 1:]), np.maximum(H[1:, :-1], H[1:, 1:])).astype(np.float64)
+            for o in self.objects:
+                fx = (o.footprint_xy[:, 0] - self.x0) / r
+                fy = (o.footprint_xy[:, 1] - self.y0) / r
+                j0, j1 = max(int(math.floor(fx.min())) - 1, 0), min(int(math.floor(fx.max())) + 1, n - 1)
+                i0, i1 = max(int(math.floor(fy.min())) - 1, 0), min(int(math.floor(fy.max())) + 1, n - 1)
+                if j0 <= j1 and i0 <= i1:
+                    np.maximum(c[i0:i1 + 1, j0:j1 + 1], o.top_z, out=c[i0:i1 + 1, j0:j1 + 1])
+            self._ceiling = (c + 0.01).astype(np.float32)
+        return self._ceiling
+
+    def surface_ceiling_at(self, x_m: float, y_m: float) -> float:
+        """`surface_ceiling` at one map point (clamped into the world): no surface there is higher,
+        except a walker's."""
+        c = self.surface_ceiling()
+        n = self.n
+        j = min(max(int((float(x_m) - self.x0) // self.resolution_m), 0), n - 1)
+        i = min(max(int((float(y_m) - self.y0) // self.resolution_m), 0), n - 1)
+        return float(c[i, j])
+
     def _stencil(self, r_cells: float) -> tuple[np.ndarray, np.ndarray]:
         k = int(math.ceil(r_cells)) + 1
         di, dj = np.meshgrid(np.arange(-k, k + 1), np.arange(-k, k + 1), indexing="ij")

@@ -183,6 +183,34 @@ def test_touchdown_recorded_with_position_tilt_and_vertical_speed(ground_z):
     assert sim.yaw_rad == pytest.approx(0.3, abs=0.02)
 
 
+def test_a_ground_ceiling_changes_no_touchdown_and_spares_the_exact_ground_in_the_air():
+    # a 3 m step (a roof) on a slope: the ceiling is the step's top, a little over, per 1 m cell
+    def ground(x, y):
+        calls[0] += 1
+        return 0.1 * x + (3.0 if 3.0 <= x <= 6.0 else 0.0)
+
+    def ceiling(x, y):
+        return 0.1 * (math.floor(x) + 1.0) + (3.0 if 2.0 <= x <= 7.0 else 0.0) + 0.01
+
+    tds = []
+    for ceil in (None, ceiling):
+        calls = [0]
+        sim = MultirotorSim(ground, ground_ceiling=ceil, gnss=GnssNoise.perfect(), initial_xy_map_m=(0.0, 0.0))
+        sim.set_armed(True)
+        sim.set_setpoint(Setpoint.hold_position([4.5, 0.0, 8.0]))
+        run(sim, 12.0)
+        in_air = calls[0]
+        sim.set_setpoint(Setpoint(position_map_m=np.array([4.5, 0.0, np.nan]),
+                                  velocity_map_m_s=np.array([np.nan, np.nan, -0.8])))
+        run(sim, 10.0)
+        assert len(sim.touchdowns) == 1
+        tds.append((sim.touchdowns[0], in_air))
+    (a, calls_a), (b, calls_b) = tds
+    assert b.time_s == a.time_s and np.array_equal(b.position_map_m, a.position_map_m)
+    assert b.ground_z_m == pytest.approx(3.45, abs=0.01) and b.vertical_velocity_m_s == a.vertical_velocity_m_s
+    assert calls_b < calls_a / 10  # the climb and the hover took the exact ground on every step
+
+
 def test_rests_aligned_with_slope_and_hard_landing_speed_recorded():
     slope = 0.2  # dz/dx
     sim = MultirotorSim(lambda x, y: slope * x, gnss=GnssNoise.perfect())

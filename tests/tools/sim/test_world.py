@@ -119,6 +119,30 @@ def test_height_at_matches_the_ray_cast_mesh(test_world):
     assert (cls_cast == test_world.class_at(xy[terrain, 0], xy[terrain, 1])).mean() >= 0.99
 
 
+def test_the_surface_ceiling_bounds_the_top_surface_and_hugs_open_ground(test_world):
+    """The physics skips the exact (ray-cast) ground while the gear is over the ceiling: it must
+    never be under the surface, objects included, and be near it on open ground."""
+    from tools.sim.runner import ground_ceiling_fn, ground_height_fn
+
+    w = test_world
+    rng = np.random.default_rng(4)
+    xy = [rng.uniform(-31, 31, (4000, 2))]  # the whole world and a little past its edge
+    for o in w.objects:  # densely over and round every object (tree crown, car, rocks)
+        lo, hi = o.footprint_xy.min(0) - 0.5, o.footprint_xy.max(0) + 0.5
+        xy.append(rng.uniform(lo, hi, (300, 2)))
+    xy = np.concatenate(xy)
+    ground, ceiling = ground_height_fn(w), ground_ceiling_fn(w)
+    z = np.array([ground(x, y) for x, y in xy])
+    c = np.array([ceiling(x, y) for x, y in xy])
+    assert np.isfinite(z).all()
+    walker = ~np.isfinite(c)  # near the walker's standing place: no bound, the exact ground
+    xy0 = w.walkers[0].pose_at(0)[0]
+    assert (np.hypot(*(xy[walker] - xy0).T) < 1.0).all()
+    assert (c[~walker] >= z[~walker]).all(), f"{(c[~walker] < z[~walker]).sum()} points above the ceiling"
+    open_ground = np.array([w.surface_ceiling_at(x, y) for x, y in xy[:4000]]) - z[:4000] < 0.05
+    assert open_ground.mean() > 0.8  # most cells: within 5 cm of the ground (not a loose box)
+
+
 # ---------------------------------------------------------------------------------------------
 # safe landing ground truth
 # ---------------------------------------------------------------------------------------------
