@@ -216,6 +216,18 @@ def verdict(samples: list[dict[str, Any]], warmup_s: float) -> dict[str, Any]:
         h1 = [s["shm"][name] for s in tail if s.get("shm", {}).get(name) is not None]
         if h0 and h1:
             m.update(shm_start_mb=round(float(np.median(h0)) / 2**20, 1), shm_end_mb=round(float(np.median(h1)) / 2**20, 1))
+    # real time: the simulator's frames and sweeps skipped over the window (a main-loop step
+    # late by a period or more skips to the newest) or superseded (a render still busy with the
+    # last when the next was due), and the IMU samples mapping's LIO took per second (the
+    # simulator's 200 Hz arrives batched)
+    realtime: dict[str, float] = {}
+    for name, c1 in last["counters"].items():
+        c0 = first["counters"].get(name, {})
+        for k, v in c1.items():
+            if k.endswith(("_skipped", "_superseded")):
+                realtime[f"{name}:{k}"] = v - c0.get(k, 0)
+        if "lio:imu" in c1 and last["t"] > first["t"]:
+            realtime[f"{name}:lio:imu_samples_per_s"] = round((c1["lio:imu"] - c0.get("lio:imu", 0)) / (last["t"] - first["t"]), 1)
     # CPU: each process's mean share of one core over the window
     cpu = {}
     for name, c0 in first.get("cpu_s", {}).items():
@@ -226,7 +238,7 @@ def verdict(samples: list[dict[str, Any]], warmup_s: float) -> dict[str, Any]:
     mem_ok = all(m.get(key, m["growth"]) < MEMORY_GROWTH_LIMIT for m in memory.values())
     return {"warmup_s": warmup_s, "window_s": round(last["t"] - first["t"], 1), "memory": memory,
             "memory_ok": mem_ok, "memory_judged_on": judged_on, "edge_s": round(edge_s, 1), "map_sizes": gauges, "drops": drops, "drops_beyond_policy": bad_drops, "drops_ok": not bad_drops,
-            "rates": rates, "cpu_cores": cpu}
+            "rates": rates, "cpu_cores": cpu, "realtime": realtime}
 
 
 def markdown(v: dict[str, Any]) -> str:
@@ -245,6 +257,8 @@ def markdown(v: dict[str, Any]) -> str:
         lines.append("")
         lines.append(f"{name} map sizes (after warm-up -> end): "
                      + ", ".join(f"{k} {a} -> {b}" for k, (a, b) in sorted(g.items())))
+    if v.get("realtime"):
+        lines += ["", "Real time over the window: " + ", ".join(f"{k} {x}" for k, x in v["realtime"].items())]
     if v.get("cpu_cores"):
         lines += ["", f"CPU over the window, cores (of {os.cpu_count()}): "
                   + ", ".join(f"{n} {c:.2f}" for n, c in v["cpu_cores"].items())

@@ -128,7 +128,7 @@ class CloseLook:
     def reset(self) -> None:
         self._site: np.ndarray | None = None
         self._window: list[np.ndarray] = []
-        self._rough: CloseLookVerdict | None = None
+        # latched: once "rough", no later window replaces it (the site stays refused)
         self.verdict = CloseLookVerdict("unseen", 0, float("nan"), 0.0, 0)
         # over the whole look at this site (for the log and the evaluation): the most cells over
         # the limit and the largest cell residual of any window, the sweeps judged, and whether the
@@ -152,7 +152,7 @@ class CloseLook:
         h = float(vehicle_xyz[2] - site[2])
         if h < self.cfg.min_height_m and self.judged:
             self.finished = True
-        if self.cfg.min_height_m <= h <= self.cfg.max_height_m and self._rough is None:
+        if self.cfg.min_height_m <= h <= self.cfg.max_height_m and self.verdict.state != "rough":
             lev = level_sweep(points_map, site, self.cfg)
             if lev is not None:
                 self._window = (self._window + [lev])[-self.cfg.window_sweeps:]
@@ -161,12 +161,10 @@ class CloseLook:
                 self.peak_cells = max(self.peak_cells, self.verdict.bump_cells)
                 if math.isfinite(self.verdict.max_residual_m):
                     self.peak_residual_m = max(self.peak_residual_m, self.verdict.max_residual_m)
-                if self.verdict.state == "rough":
-                    self._rough = self.verdict
         return self.verdict
 
     def verdict_for(self, site_xyz: np.ndarray) -> CloseLookVerdict | None:
         """The verdict if it is about this site (within same_site_m), else None."""
         if self._site is None or float(np.linalg.norm(np.asarray(site_xyz)[:2] - self._site[:2])) > self.cfg.same_site_m:
             return None
-        return self._rough or self.verdict
+        return self.verdict

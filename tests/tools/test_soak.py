@@ -9,7 +9,15 @@ import sys
 
 import pytest
 
-from tools.soak import POLICY_DROPS, cpu_seconds, memory_bytes, process_tree_cpu, process_tree_memory, verdict
+from tools.soak import (
+    POLICY_DROPS,
+    cpu_seconds,
+    markdown,
+    memory_bytes,
+    process_tree_cpu,
+    process_tree_memory,
+    verdict,
+)
 
 
 def _s(t, rss, drops=None, rate=10.0):
@@ -158,5 +166,11 @@ def test_the_verdict_gives_each_processs_share_of_a_core():
                ((0, 0.0), (60, 10.0), (120, 40.0), (180, 70.0))]
     v = verdict(samples, warmup_s=60)
     assert v["cpu_cores"] == {"vision": pytest.approx(0.5), "sim": pytest.approx(1.0)}
+    for t, smp in zip((0, 60, 120, 180), samples, strict=True):  # frames skipped, IMU samples taken
+        smp["counters"] = {"sim": {"camera_frames_skipped": 5 + (t > 60) * 3, "render_camera_ms_p50": 40},
+                           "mapping": {"lio:imu": 200 * t}}
+    rt = verdict(samples, warmup_s=60)["realtime"]
+    assert rt == {"sim:camera_frames_skipped": 3, "mapping:lio:imu_samples_per_s": 200.0}
+    assert "sim:camera_frames_skipped 3" in markdown(verdict(samples, warmup_s=60))
     samples[-1]["cpu_s"]["sim"] = None  # gone at the end: no share
     assert "sim" not in verdict(samples, warmup_s=60)["cpu_cores"]

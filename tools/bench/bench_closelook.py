@@ -9,8 +9,8 @@ mount), one sweep per `--step-m`, the vehicle 0.1 m (1 sigma) off the site and l
 horizontal, 2 cm height, 0.3 deg, 1 sigma) and is fed to `CloseLook` with the mapping service's
 defaults and, as the closed loop sets it, the scenario's footprint plus the search's margin as the
 radius (`--config` overrides fields). Reported: the share of rough sites called rough
-(detected), of safe sites called rough (false aborts) and left unseen, and the height at which
-the verdict was first reached.
+(detected), of safe sites called rough (false aborts) and left unseen, the height at which
+the verdict was first reached, and the wall time of each sweep the look judged.
 
 Usage: python -m tools.bench.bench_closelook [--world rough_paved:128 ...] [--per-kind 8] [--json out.json]
 """
@@ -38,8 +38,11 @@ def default_config() -> CloseLookConfig:
     return m.close_look.core(SiteSearchConfig.from_dict(dict(m.sites.search)).candidate_radius_m)
 
 
-def descend(world, scn, xy: np.ndarray, cfg: CloseLookConfig, rng: np.random.Generator, step_m: float = 0.1):
-    """(verdict, height of the first verdict other than unseen or None) of one rendered descent."""
+def descend(world, scn, xy: np.ndarray, cfg: CloseLookConfig, rng: np.random.Generator, step_m: float = 0.1,
+            judge_ms: list[float] | None = None):
+    """(verdict, height of the first verdict other than unseen or None) of one rendered descent;
+    judge_ms, if given, gets the wall time (ms) of each `add_sweep` that judged a window (the
+    mapping service's cost per sweep in the band)."""
     from tools.sim.lidar import Lidar
     from tools.sim.world import make_pose
 
@@ -57,7 +60,10 @@ def descend(world, scn, xy: np.ndarray, cfg: CloseLookConfig, rng: np.random.Gen
         err = make_pose(tuple(rng.normal(0.0, [0.03, 0.03, 0.02])), tuple(np.radians(rng.normal(0.0, 0.3, 3))))
         T_map = err @ T_lidar
         pts = sweep.xyz_m.astype(np.float64) @ T_map[:3, :3].T + T_map[:3, 3]
+        n0, t0 = look.judged, time.perf_counter()
         v = look.add_sweep(pts, (err @ T)[:3, 3], site)
+        if judge_ms is not None and look.judged > n0:
+            judge_ms.append(1e3 * (time.perf_counter() - t0))
         if first is None and v.state != "unseen":
             first = float(h)
     return look.verdict_for(site), first
@@ -80,8 +86,10 @@ def run_world(spec: str, per_kind: int, cfg: CloseLookConfig, seed: int, step_m:
     rows = []
     for kind, pool in (("rough", np.flatnonzero(reason == int(Reason.ROUGH))), ("safe", np.flatnonzero(c.safe))):
         for j in rng.choice(pool, min(per_kind, len(pool)), replace=False):
-            v, first = descend(world, scn, np.array([X[j], Y[j]]), cfg, rng, step_m)
+            ms: list[float] = []
+            v, first = descend(world, scn, np.array([X[j], Y[j]]), cfg, rng, step_m, ms)
             rows.append({"world": spec, "kind": kind, "radius_m": cfg.radius_m, "xy": [round(float(X[j]), 2), round(float(Y[j]), 2)],
+                         "judge_ms": [round(t, 2) for t in ms],
                          "true_roughness_m": round(float(c.roughness_m[j]), 3), "state": v.state,
                          "bump_cells": v.bump_cells, "max_residual_m": round(v.max_residual_m, 3),
                          "coverage": round(v.coverage, 2), "first_verdict_height_m": first})
@@ -97,6 +105,10 @@ def summarize(rows: list[dict]) -> dict:
         hs = [x["first_verdict_height_m"] for x in r if x["first_verdict_height_m"] is not None]
         out[kind] = {"n": len(r), **{s: sum(x["state"] == s for x in r) for s in ("rough", "smooth", "unseen")},
                      "first_verdict_height_m_median": float(np.median(hs)) if hs else None}
+    ms = np.array([t for x in rows for t in x.get("judge_ms", [])])
+    if ms.size:
+        out["judge_ms"] = {"n": int(ms.size), "median": round(float(np.median(ms)), 2),
+                           "p95": round(float(np.percentile(ms, 95)), 2), "max": round(float(ms.max()), 2)}
     return out
 
 
@@ -127,7 +139,13 @@ def main(argv: list[str] | None = None) -> int:
     out("| sites | n | called rough | smooth | unseen | first verdict at (median m) |\n")
     out("|---|---|---|---|---|---|\n")
     for kind, s in summary.items():
+        if kind == "judge_ms":
+            continue
         out(f"| truly {kind} | {s['n']} | {s['rough']} | {s['smooth']} | {s['unseen']} | {s['first_verdict_height_m_median']} |\n")
+    if "judge_ms" in summary:
+        j = summary["judge_ms"]
+        out(f"# per sweep judged (add_sweep: level the sweep, judge the window; this process's threads): "
+            f"median {j['median']} ms, p95 {j['p95']} ms, max {j['max']} ms over {j['n']} sweeps\n")
     for r in rows:
         if (r["kind"] == "safe") == (r["state"] == "rough") or r["state"] == "unseen":
             out(f"  {r['world']} {r['kind']} at {r['xy']}: {r['state']} ({r['bump_cells']} cells, "

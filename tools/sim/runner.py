@@ -456,6 +456,11 @@ class SimService(Service):
         for k, v in self.render_ms.items():
             if v:
                 self.stats.counters[f"render_{k}_ms_p50"] = int(np.percentile(v, 50))
+        if not getattr(self, "workers", {}):
+            # render threads: jobs replaced by a newer one before the thread took them (it was
+            # still rendering the last): frames and sweeps the sensors did not deliver
+            self.stats.counters["camera_jobs_superseded"] = self.cam_jobs.dropped
+            self.stats.counters["lidar_jobs_superseded"] = self.lidar_jobs.dropped
         for k, w in getattr(self, "workers", {}).items():
             # jobs the render process replaced by a newer one before rendering: it was busy
             self.stats.counters[f"{k}_jobs_superseded"] = w.superseded

@@ -135,10 +135,10 @@ def test_config_is_checked_at_load():
 
 def test_the_simulators_rubble_is_rough_and_its_pad_smooth():
     """The simulator's LiDAR (its Bpearl, range noise, mount) over rough_paved's rubble and its pad,
-    with LIO-sized pose errors per sweep."""
-    from tools.sim.lidar import Lidar
+    with LIO-sized pose errors per sweep (the close look's bench descent)."""
+    from tools.bench.bench_closelook import descend
     from tools.sim.scenario import load_scenario
-    from tools.sim.world import Reason, SimWorld, make_pose
+    from tools.sim.world import Reason, SimWorld
 
     scn = load_scenario("rough_paved")
     world = SimWorld(scn)
@@ -146,21 +146,7 @@ def test_the_simulators_rubble_is_rough_and_its_pad_smooth():
     spots = {"rubble": (15.0, 0.0), "pad": (10.0, -20.0)}
     c = world.evaluate_sites(np.array([v[0] for v in spots.values()]), np.array([v[1] for v in spots.values()]))
     assert Reason(int(c.reason[0])) == Reason.ROUGH and c.safe[1]
-    lidar = Lidar.from_config(scn.lidar, seed=3)
-    verdicts = {}
-    for name, (x, y) in spots.items():
-        site = np.array([x, y, float(world.height_at(x, y))])
-        look = CloseLook(CFG)
-        for k, h in enumerate(np.arange(4.4, 1.55, -0.2)):
-            tilt = np.radians(rng.normal(0, 2.0, 2))  # the vehicle leaning into the wind
-            T = make_pose((x + rng.normal(0, 0.1), y + rng.normal(0, 0.1), site[2] + h), (tilt[0], tilt[1], 0.3))
-            T_lidar = T @ lidar.T_body_lidar
-            sweep = lidar.render(world, T_lidar, k * 100_000_000)
-            err = make_pose(tuple(rng.normal(0, [0.03, 0.03, 0.02])), tuple(np.radians(rng.normal(0, 0.3, 3))))
-            T_map = err @ T_lidar  # the pose LIO would give that sweep
-            pts = sweep.xyz_m.astype(np.float64) @ T_map[:3, :3].T + T_map[:3, 3]
-            look.add_sweep(pts, (err @ T)[:3, 3], site)
-        verdicts[name] = look.verdict_for(site)
+    verdicts = {name: descend(world, scn, np.array(xy), CFG, rng, step_m=0.2)[0] for name, xy in spots.items()}
     assert verdicts["rubble"].state == "rough", verdicts
     assert verdicts["pad"].state == "smooth" and verdicts["pad"].max_residual_m < 0.035, verdicts
     assert math.isfinite(verdicts["pad"].coverage) and verdicts["pad"].coverage >= 0.5

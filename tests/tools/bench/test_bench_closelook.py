@@ -17,4 +17,9 @@ def test_the_bench_calls_rubble_rough_and_the_pad_smooth(tmp_path, capsys):
     assert s["safe"]["n"] == 2 and s["safe"]["rough"] == 0 and s["safe"]["smooth"] == 2, rep["rows"]
     assert all(r["first_verdict_height_m"] >= 3.5 for r in rep["rows"]), rep["rows"]
     assert all(r["true_roughness_m"] > 0.03 for r in rep["rows"] if r["kind"] == "rough")
-    assert "| truly rough | 2 | 2 |" in capsys.readouterr().out
+    j = s["judge_ms"]  # a safe site's look judges every sweep in the band (4.5-1.5 m at 0.3 m); a rough one stops at rough
+    assert j["n"] == sum(len(r["judge_ms"]) for r in rep["rows"])
+    assert all(len(r["judge_ms"]) >= (8 if r["kind"] == "safe" else 1) for r in rep["rows"]), rep["rows"]
+    assert 0 < j["median"] <= j["p95"] <= j["max"]
+    text = capsys.readouterr().out
+    assert "| truly rough | 2 | 2 |" in text and "per sweep judged" in text
