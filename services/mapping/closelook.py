@@ -105,9 +105,19 @@ def judge(residuals: list[np.ndarray], cfg: CloseLookConfig) -> CloseLookVerdict
         return CloseLookVerdict("unseen", 0, float("nan"), 0.0, 0)
     q = np.concatenate(residuals, axis=0)
     ij = np.floor(q[:, :2] / cfg.cell_m).astype(np.int64)
-    _, inv, cnt = np.unique(ij, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    mean = np.bincount(inv, q[:, 2]) / cnt
+    # one integer key per cell, counted by bincount over the cells' bounding box (a disc's:
+    # ~600 cells), not np.unique on rows (which sorts: 22 ms on 5 sweeps' ~40k points)
+    ij -= ij.min(axis=0)
+    width = int(ij[:, 1].max()) + 1
+    key = ij[:, 0] * width + ij[:, 1]
+    if (int(ij[:, 0].max()) + 1) * width <= 4_000_000:
+        cnt = np.bincount(key)
+        sums = np.bincount(key, q[:, 2])
+        occupied = cnt > 0
+        cnt, mean = cnt[occupied], sums[occupied] / cnt[occupied]
+    else:  # points spread far beyond a disc (not from level_sweep)
+        _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+        mean = np.bincount(inv.ravel(), q[:, 2]) / cnt
     seen = cnt >= cfg.min_cell_points
     coverage = float(min(1.0, seen.sum() / n_disc))
     if not seen.any():
