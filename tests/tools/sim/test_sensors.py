@@ -220,10 +220,22 @@ def test_camera_textures_distinguish_classes_with_variation(test_world, layout):
 
 def test_camera_rejects_bad_pose(test_world):
     cam = Camera(64, 48)
-    with pytest.raises(CameraError):
-        cam.render(test_world, np.full((4, 4), np.nan))
-    with pytest.raises(CameraError):
-        cam.render(test_world, np.eye(3))
+    for bad in (np.full((4, 4), np.nan), np.eye(3)):
+        with pytest.raises(CameraError):
+            cam.render(test_world, bad)
+        with pytest.raises(CameraError):
+            cam.render_rgb(test_world, bad)
+
+
+def test_the_published_image_is_the_rendered_frames(test_world, layout):
+    # render_rgb (what the simulator publishes) is render's image, without the truth images:
+    # the same pixels over the pad, the water and the tree, at a tilt
+    cam = Camera(160, 96, seed=5)
+    for (x, y), h in ((layout["pad"], 12.0), (layout["water"], 20.0), (layout["tree"], 15.0)):
+        T = make_pose((x, y, h), (0.05, -0.04, 0.7)) @ cam.T_body_camera
+        fr = cam.render(test_world, T, stamp_ns=123)
+        assert np.array_equal(cam.render_rgb(test_world, T, stamp_ns=123), fr.rgb)
+        assert fr.rgb.std() > 5  # an image, not a blank
 
 
 # ---------------------------------------------------------------------------------------------
