@@ -1,8 +1,8 @@
 """The close look: the chosen site's ground judged from the sweeps of the last few metres.
 
 From the mapping altitude (~11 m) the voxel map cannot show rocks of 5-15 cm that are
-0.15-0.4 m wide: the LiDAR's rings are ~0.5 m apart there, 0.15 m voxels average a rock with
-the ground round it and the LIO height jitter between sweeps is of the same size (BENCHMARKS.md,
+0.15-0.4 m wide: the LiDAR's rings are ~0.5 m apart there and 0.15 m voxels average a rock with
+the ground round it (the LIO's height jitter between sweeps may add to it; not measured) (BENCHMARKS.md,
 session 17: over a rock field a 5 cm bump stood 1 cm above its surroundings in the flown map).
 Low over the site the same LiDAR sees it finely: the dome's rings are 2.9 deg apart, 0.15 m
 from 3 m, with thousands of returns on the footprint per sweep.

@@ -193,21 +193,25 @@ class SnapshotSettings(StrictModel):
     max_points: int = Field(30_000, ge=100)
 
 
+_CL = CloseLookConfig()
+
+
 class CloseLookSettings(StrictModel):
     """The chosen site judged from the descent's own sweeps (closelook.py): from the mapping
     altitude the map does not show 5-15 cm rocks (BENCHMARKS.md, session 17)."""
 
-    enabled: bool = True
-    min_height_m: float = Field(1.5, ge=0)  # above the site; sweeps in this band are judged
-    max_height_m: float = Field(4.5, gt=0)
+    # defaults are CloseLookConfig's own (one place to tune them); the bounds are the loader's
+    enabled: bool = _CL.enabled
+    min_height_m: float = Field(_CL.min_height_m, ge=0)  # above the site; sweeps in this band are judged
+    max_height_m: float = Field(_CL.max_height_m, gt=0)
     radius_m: float | None = Field(None, gt=0)  # None: the search's candidate radius
-    band_m: float = Field(0.3, gt=0)
-    cell_m: float = Field(0.1, gt=0)
-    min_cell_points: int = Field(16, ge=1)  # a cell is observed with this many returns
-    min_coverage: float = Field(0.5, gt=0, le=1.0)
-    bump_height_m: float = Field(0.045, gt=0)  # this far off the sweep's plane ...
-    bump_min_cells: int = Field(4, ge=1)  # ... in this many cells: rough, the re-test fails
-    window_sweeps: int = Field(5, ge=1)
+    band_m: float = Field(_CL.band_m, gt=0)
+    cell_m: float = Field(_CL.cell_m, gt=0)
+    min_cell_points: int = Field(_CL.min_cell_points, ge=1)  # a cell is observed with this many returns
+    min_coverage: float = Field(_CL.min_coverage, gt=0, le=1.0)
+    bump_height_m: float = Field(_CL.bump_height_m, gt=0)  # this far off the sweep's plane ...
+    bump_min_cells: int = Field(_CL.bump_min_cells, ge=1)  # ... in this many cells: rough, the re-test fails
+    window_sweeps: int = Field(_CL.window_sweeps, ge=1)
 
     @model_validator(mode="after")
     def _check(self) -> CloseLookSettings:

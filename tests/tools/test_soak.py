@@ -3,9 +3,11 @@ benchmark, BENCHMARKS.md), and its memory reading on a real process tree."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -18,6 +20,21 @@ from tools.soak import (
     process_tree_memory,
     verdict,
 )
+
+
+@contextlib.contextmanager
+def _child(code: str, ready, timeout_s: float = 20.0):
+    """A Python child running `code`, yielded once ready(pid) holds (or after timeout_s); killed
+    and reaped on the way out."""
+    child = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        deadline = time.monotonic() + timeout_s
+        while not ready(child.pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        yield child
+    finally:
+        child.kill()
+        child.wait()
 
 
 def _s(t, rss, drops=None, rate=10.0):
@@ -56,17 +73,9 @@ def test_memory_of_a_process_and_its_children():
         return None if m is None else m["rss"]
 
     assert rss(os.getpid()) > 10 * 2**20
-    child = subprocess.Popen([sys.executable, "-c", "import time; b = bytearray(80 * 2**20); time.sleep(30)"])
-    try:
-        import time
-
-        deadline = time.monotonic() + 20
-        while (rss(child.pid) or 0) < 80 * 2**20 and time.monotonic() < deadline:
-            time.sleep(0.1)
+    code = "import time; b = bytearray(80 * 2**20); time.sleep(30)"
+    with _child(code, lambda pid: (rss(pid) or 0) >= 80 * 2**20) as child:
         assert tree_rss(os.getpid()) >= rss(os.getpid()) + 80 * 2**20
-    finally:
-        child.kill()
-        child.wait()
     assert rss(child.pid) is None and tree_rss(child.pid) is None
 
 
@@ -143,20 +152,12 @@ def test_the_verdict_judges_private_memory_by_window_medians():
 
 
 def test_cpu_time_of_a_busy_child_counts_in_its_parents_tree():
-    import time
-
-    child = subprocess.Popen([sys.executable, "-c", "import time\nt = time.time()\nwhile time.time() - t < 30: pass"])
-    try:
-        deadline = time.monotonic() + 20
-        while (cpu_seconds(child.pid) or 0.0) < 1.0 and time.monotonic() < deadline:
-            time.sleep(0.1)
+    code = "import time\nt = time.time()\nwhile time.time() - t < 30: pass"
+    with _child(code, lambda pid: (cpu_seconds(pid) or 0.0) >= 1.0) as child:
         busy = cpu_seconds(child.pid)
         assert busy is not None and busy >= 1.0  # a spinning loop: about a second per second
         # the parent's tree holds its own time and the child's (read after the child's)
         assert process_tree_cpu(os.getpid()) >= cpu_seconds(os.getpid()) + busy - 0.05
-    finally:
-        child.kill()
-        child.wait()
     assert cpu_seconds(child.pid) is None and process_tree_cpu(child.pid) is None
 
 

@@ -182,10 +182,10 @@ class TextureBank:
         s = self.TILE / period_m
         mu = np.mod(np.asarray(u, np.float32) * np.float32(s), np.float32(self.TILE)).reshape(1, -1)
         mv = np.mod(np.asarray(v, np.float32) * np.float32(s), np.float32(self.TILE)).reshape(1, -1)
-        return remap_chunked(tile, mu, mv, cv2.BORDER_WRAP).reshape(np.shape(u))
+        return remap_points(tile, mu, mv, cv2.BORDER_WRAP).reshape(np.shape(u))
 
 
-def remap_chunked(img: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int) -> np.ndarray:
+def remap_points(img: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int) -> np.ndarray:
     """cv2.remap (bilinear) of a float32 image at (1,N) float32 pixel coordinates, in one call on
     rows of 1024 (OpenCV limits map sizes to 32767 columns; the last row is padded)."""
     n = mx.shape[1]
@@ -525,5 +525,5 @@ def _smoothstep01(x: np.ndarray) -> np.ndarray:
 
 
 def _bilinear_clamped(img: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
-    return remap_chunked(img, np.asarray(gx, np.float32).reshape(1, -1), np.asarray(gy, np.float32).reshape(1, -1),
+    return remap_points(img, np.asarray(gx, np.float32).reshape(1, -1), np.asarray(gy, np.float32).reshape(1, -1),
                          cv2.BORDER_REPLICATE)

@@ -175,16 +175,22 @@ def calibration_for(scn: Scenario) -> Calibration:
                        source=f"simulator scenario {scn.name or 'unnamed'}")
 
 
+def _clamp_into(world: SimWorld):
+    """(x, y) -> (x, y) moved onto the world's terrain (beyond its edge: the edge)."""
+    lo_x, lo_y = world.x0 + 1e-6, world.y0 + 1e-6
+    hi_x, hi_y = world.x0 + world.size_m - 1e-6, world.y0 + world.size_m - 1e-6
+    return lambda x, y: (min(max(float(x), lo_x), hi_x), min(max(float(y), lo_y), hi_y))
+
+
 def ground_height_fn(world: SimWorld):
     """ground(x, y) -> z (m, map) of the surface a vehicle stands on: the terrain or an object
     top. Beyond the terrain's edge the ground goes on at the edge's height: a vehicle that flies
     off the world must not stop the physics (an evaluation flight did: NaN ground at y = 100 m
     raised on every step and froze the simulator)."""
-    lo_x, lo_y = world.x0 + 1e-6, world.y0 + 1e-6
-    hi_x, hi_y = world.x0 + world.size_m - 1e-6, world.y0 + world.size_m - 1e-6
+    clamp = _clamp_into(world)
 
     def ground(x, y):
-        x, y = min(max(float(x), lo_x), hi_x), min(max(float(y), lo_y), hi_y)
+        x, y = clamp(x, y)
         z, _ = world.surface_at(x, y)
         z = float(np.asarray(z).reshape(-1)[0])
         return z if np.isfinite(z) else float(world.height_at(x, y))
@@ -198,14 +204,17 @@ def ground_ceiling_fn(world: SimWorld):
     took a third of the simulator's interpreter time with the whole system running); +inf within
     reach of a walker, whom the exact ground sees standing at its path's start (it is cast at
     t = 0)."""
-    lo_x, lo_y = world.x0 + 1e-6, world.y0 + 1e-6
-    hi_x, hi_y = world.x0 + world.size_m - 1e-6, world.y0 + world.size_m - 1e-6
+    clamp = _clamp_into(world)
+    standing: dict[int, tuple[float, float, float]] = {}  # walker id -> x, y, reach (constant)
 
     def ceiling(x, y):
-        x, y = min(max(float(x), lo_x), hi_x), min(max(float(y), lo_y), hi_y)
+        x, y = clamp(x, y)
         for w in world.walkers:
-            xy, _ = w.pose_at(0)
-            if math.hypot(x - float(xy[0]), y - float(xy[1])) <= w.footprint_radius_m + world.resolution_m:
+            if w.walker_id not in standing:
+                xy, _ = w.pose_at(0)
+                standing[w.walker_id] = (float(xy[0]), float(xy[1]), w.footprint_radius_m + world.resolution_m)
+            wx, wy, reach = standing[w.walker_id]
+            if math.hypot(x - wx, y - wy) <= reach:
                 return math.inf
         return world.surface_ceiling_at(x, y)
 

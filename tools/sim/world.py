@@ -756,6 +756,7 @@ class SimWorld:
         # objects
         self.objects: list[WorldObject] = []
         self.walkers: list[Walker] = []
+        self._ceiling: np.ndarray | None = None  # surface_ceiling, built on first use
         self._parts: list[tuple[_Part, int, int]] = []  # (part, class, object id)
         self._placed: list[tuple[float, float, float]] = []  # (x, y, radius) for spacing
         obj_rng = scn.rng("objects")
@@ -1241,7 +1242,7 @@ class SimWorld:
         anywhere in the cell, walkers aside (the highest corner of the cell's two triangles, and
         the top of every object whose footprint's box, one cell wider, touches it), 1 cm over for
         the ray's rounding. Built once, on first use (objects are all placed by then)."""
-        if getattr(self, "_ceiling", None) is None:
+        if self._ceiling is None:
             H, n, r = self.heights, self.n, self.resolution_m
             c = np.maximum(np.maximum(H[:-1, :-1], H[:-1, 1:]), np.maximum(H[1:, :-1], H[1:, 1:])).astype(np.float64)
             for o in self.objects:

@@ -77,6 +77,21 @@ def test_a_rock_outside_the_disc_or_a_ramp_is_not_rough():
     assert v.state == "smooth" and v.max_residual_m < 0.03, v
 
 
+def test_judge_counts_cells_alike_for_a_disc_and_for_points_spread_far():
+    # level_sweep's discs are counted over their bounding box; residuals spread over kilometres
+    # (not from level_sweep) take the sorting path: the cells' verdict must not depend on which
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(-1.1, 1.1, (30000, 2))  # ~60 returns per 0.1 m cell
+    r = rng.normal(0.0, 0.01, len(xy))
+    r[(xy[:, 0] >= 0.3) & (xy[:, 0] < 0.5) & (xy[:, 1] >= 0.0) & (xy[:, 1] < 0.2)] += 0.08  # a rock on 4 cells
+    disc = [np.column_stack([xy, r])]
+    v = judge(disc, CFG)
+    assert v.state == "rough" and v.bump_cells == 4 and v.max_residual_m > 0.07, v
+    far = [np.vstack([disc[0], [[5000.0, -5000.0, 0.0]] * CFG.min_cell_points])]  # one far, flat cell
+    w = judge(far, CFG)
+    assert (w.state, w.bump_cells, w.max_residual_m) == (v.state, v.bump_cells, v.max_residual_m), (v, w)
+
+
 def test_only_the_height_band_is_judged():
     """Above max_height_m the rings are too far apart; below min_height_m the legs crowd the view."""
     rng = np.random.default_rng(4)
