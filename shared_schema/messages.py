@@ -314,11 +314,18 @@ class Odometry(Message):
     degenerate: bool
     degenerate_axes: list[str]
     n_features: int
+    # The LiDAR lock (services/mapping/lidarlock.py), in FINAL: what to add to this pose's x/y to
+    # be in the frame of the sweeps the site was chosen in (the autopilot's walk since then, as
+    # the LiDAR sees it against them), and its standard deviation; None when there is none
+    lock_offset_m: Annotated[np.ndarray, Arr(F8, (2,))] | None = None
+    lock_std_m: float | None = None
 
     def validate(self) -> None:
         n = float(np.linalg.norm(self.quat_xyzw))
         if abs(n - 1.0) > 1e-3:
             raise SchemaError(f"odometry.quat_xyzw: norm {n:.4f} is not 1")
+        if self.lock_offset_m is not None and not (self.lock_std_m is not None and self.lock_std_m > 0):
+            raise SchemaError("odometry: lock_offset_m needs a positive lock_std_m")
 
 
 @message("map_snapshot")

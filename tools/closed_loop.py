@@ -132,7 +132,7 @@ class TrialResult:
     drops: dict[str, dict[str, int]]
     rates_hz: dict[str, dict[str, float]]  # per service, from its last health message
     out_dir: str
-    ground_lock: dict[str, dict[str, int]] = field(default_factory=dict)  # its counters (vision, flight)
+    ground_lock: dict[str, dict[str, int]] = field(default_factory=dict)  # its and the LiDAR lock's counters (vision, flight)
 
     def summary(self) -> str:
         if self.outcome != "landed" or self.dist_to_chosen_m is None:
@@ -509,7 +509,7 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
         area_centre_world=None if centre is None else [round(centre[0], 3), round(centre[1], 3)], intrusion=intrusion,
         any_safe_site_exists=bool(safemap.safe.any()), aborts=aborts, duration_s=round(duration, 1), drops=drops,
         rates_hz={k: {t: round(v, 2) for t, v in h.rates_hz.items()} for k, h in health.items()}, out_dir=str(out),
-        ground_lock={k: {c: n for c, n in h.counters.items() if c.startswith("ground_lock")}
+        ground_lock={k: {c: n for c, n in h.counters.items() if c.startswith(("ground_lock", "lidar_lock"))}
                      for k, h in health.items() if k in ("vision", "flight")})
 
 

@@ -75,6 +75,12 @@ def report(results: list[dict]) -> str:
         lines.append(f"ground lock used in {len(locked)} of {len(landed)} landings"
                      + (f" ({np.mean(used):.0f} frames each on average); with it FINAL corrects the walk, so the "
                         "next line's walk taken out over-corrects" if locked else ""))
+    lidar = [r for r in landed if (r.get("ground_lock") or {}).get("flight", {}).get("lidar_lock_used", 0) > 0]
+    if landed:
+        lines.append(f"LiDAR lock used in {len(lidar)} of {len(landed)} landings"
+                     + (f" ({np.mean([r['ground_lock']['flight']['lidar_lock_used'] for r in lidar]):.0f} sweeps each "
+                        "on average); it takes the walk out where it holds, so the next line's walk taken out "
+                        "over-corrects there" if lidar else ""))
     if own.size:
         lines.append(f"same with the autopilot's GNSS walk over the landing taken out (the system's own error): "
                      f"mean {own.mean():.3f} m, variance {own.var():.4f} m^2, max {own.max():.3f} m; "

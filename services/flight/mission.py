@@ -221,6 +221,18 @@ class MissionConfig:
     # ground_lock_jump_restart such frames in a row the chain is restarted (a bad keyframe)
     ground_lock_max_step_m: float = 0.05
     ground_lock_jump_restart: int = 5
+    # The LiDAR lock (mapping/odometry lock_offset_m, services/mapping/lidarlock.py): in FINAL
+    # mapping registers each sweep against the sweeps of the seconds before FINAL, so it sees the
+    # autopilot's walk since the site was chosen wherever something upright stands round the
+    # site, and FINAL flies on the LIO's frame moved by it. An offset with a standard deviation
+    # over lidar_lock_max_std_m is not taken (the last one taken is held: over open ground
+    # low down the lock only predicts); one over lidar_lock_max_correction_m is refused for the
+    # rest of this FINAL. It comes before the ground lock when both are on. On rendered FINAL
+    # descents it was 1-2 cm off the truth where the walk was 7 cm on average, 15 cm at the end
+    # (tools/bench/bench_lidar_lock.py).
+    lidar_lock: bool = True
+    lidar_lock_max_std_m: float = 0.05
+    lidar_lock_max_correction_m: float = 0.3  # the site's margin: more is an error, not the walk
     site_match_radius_m: float = 1.0
     # no abort on a falling score: the score (eq. 5) is a product of three floored reciprocals
     # and on safe ground moves 2-3x as the map refines (closed loop: 3.8e5 -> 1.8e5 on a pad);
@@ -430,6 +442,8 @@ class Odometry:
     yaw_rad: float
     degenerate: bool = False
     captured_s: float | None = None  # when the sweep was taken (mission clock); None: now_s
+    lock_offset: np.ndarray | None = None  # (2,) m: the LiDAR lock's walk correction (FINAL)
+    lock_std_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -848,6 +862,9 @@ class Mission:
         self._lock_t0 = 0.0
         self._lock_jumps = 0
         self._lock_refused = False
+        self._lidar_corr: np.ndarray | None = None  # the LiDAR lock's offset taken in this FINAL
+        self._lidar_refused = False
+        self.lidar_lock_counts: dict[str, int] = {}
         self.lock_counts: dict[str, int] = {}
         self._handover_since = 0.0
         self._landing_sent = False  # Land sent: the autopilot touches down
@@ -879,8 +896,8 @@ class Mission:
             link_ok=self.link_ok,
             hold_kind=self._hold_kind if self.phase == HOLD else None,
             rejected_inputs=dict(self.rejected_inputs),
-            lock_correction_m=self._lock_corr.copy() if self.phase == FINAL and self._lock_anchor_seq is not None
-            else None,
+            lock_correction_m=self._lidar_corr.copy() if self.phase == FINAL and self._lidar_corr is not None
+            else self._lock_corr.copy() if self.phase == FINAL and self._lock_anchor_seq is not None else None,
         )
 
     def handle(self, event: Event) -> list[Command]:
@@ -994,7 +1011,10 @@ class Mission:
             p = self._pos() + off
         else:
             p = self._pos() + self._final_offset
-        if self.phase == FINAL and self._lock_corr.any():
+        if self.phase == FINAL and self._lidar_corr is not None and off is not None:
+            p = p.copy()  # the LIO's frame, where the lock measured, moved by it
+            p[:2] = self._pos()[:2] + off[:2] + self._lidar_corr
+        elif self.phase == FINAL and self._lock_corr.any():
             p = p + np.array([self._lock_corr[0], self._lock_corr[1], 0.0])
         return p
 
@@ -1180,7 +1200,34 @@ class Mission:
         pos = _vec(ev.position_map, 3, "odometry.position_map")
         if not math.isfinite(ev.yaw_rad):
             raise MissionInputError(f"odometry.yaw_rad: {ev.yaw_rad}")
+        off = None
+        if ev.lock_offset is not None:
+            off = _vec(ev.lock_offset, 2, "odometry.lock_offset")
+            if ev.lock_std_m is None or not (math.isfinite(ev.lock_std_m) and ev.lock_std_m > 0):
+                raise MissionInputError(f"odometry.lock_std_m: {ev.lock_std_m}")
         self._odom = dataclasses.replace(ev, position_map=pos)
+        if off is not None:
+            self._on_lidar_lock(off, float(ev.lock_std_m))
+
+    def _on_lidar_lock(self, off: np.ndarray, std_m: float) -> None:
+        c = self.cfg
+        if not c.lidar_lock or self.phase != FINAL or self._site is None or self._lidar_refused:
+            return
+        if std_m > c.lidar_lock_max_std_m:
+            self._lidar_count("unsure")
+            return
+        n = float(np.linalg.norm(off))
+        if n > c.lidar_lock_max_correction_m:
+            self._lidar_count("correction_too_large")
+            self._notice("warning", f"LiDAR lock would move FINAL's position {n:.2f} m: dropped, "
+                                    "flying on the estimate")
+            self._lidar_corr, self._lidar_refused = None, True
+            return
+        self._lidar_count("used")
+        self._lidar_corr = off.copy()
+
+    def _lidar_count(self, what: str) -> None:
+        self.lidar_lock_counts[what] = self.lidar_lock_counts.get(what, 0) + 1
 
     def _on_candidates(self, ev: Candidates) -> None:
         if ev.width <= 0 or ev.height <= 0:
@@ -1719,6 +1766,7 @@ class Mission:
         self._handover = self._landing_sent = False
         self._lock_corr = np.zeros(2)  # a new site is mapped in the frame of now
         self._lock_refused = False
+        self._lidar_corr, self._lidar_refused = None, False
         self._site_misses = 0
         self._odom_bad_since = None
         if site is None:

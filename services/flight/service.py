@@ -128,6 +128,7 @@ class FlightService(Service):
         self.pub_track_req = bus.publisher(FLIGHT_TRACK_REQUEST)
         self.pub_lock_req = bus.publisher(FLIGHT_GROUND_LOCK_REQUEST)
         self._lock_counts: dict[str, int] = {}
+        self._lidar_counts: dict[str, int] = {}
         self.watcher = LivelinessWatcher(bus.session, self.keys,
                                          lambda s, up: self.events.put(("alive", (s, up))))
         # ground stations: the mission hears "gcs" alive while at least one holds its token
@@ -205,6 +206,11 @@ class FlightService(Service):
                     if n > self._lock_counts.get(k, 0):
                         self.stats.count(f"ground_lock_{k}", n - self._lock_counts.get(k, 0))
                 self._lock_counts = dict(self.mission.lock_counts)
+            if kind == "odometry":
+                for k, n in self.mission.lidar_lock_counts.items():
+                    if n > self._lidar_counts.get(k, 0):
+                        self.stats.count(f"lidar_lock_{k}", n - self._lidar_counts.get(k, 0))
+                self._lidar_counts = dict(self.mission.lidar_lock_counts)
         if now >= self._next_tick:
             self._dispatch(self.mission.handle(mi.Tick(now)))
             self._next_tick = now + 1.0 / self.config.tick_hz
@@ -223,7 +229,9 @@ class FlightService(Service):
             return to_mission_telemetry(m, now)
         if kind == "odometry":
             return mi.Odometry(now, np.asarray(m.position_m, float), _yaw_from_quat(m.quat_xyzw), m.degenerate,
-                               captured_s=_captured_s(m.stamp_ns, now))
+                               captured_s=_captured_s(m.stamp_ns, now),
+                               lock_offset=None if m.lock_offset_m is None else np.asarray(m.lock_offset_m, float),
+                               lock_std_m=m.lock_std_m)
         if kind == "candidates":
             return mi.Candidates(now, m.seq, m.width, m.height, [
                 mi.CandidateInfo(id=c.id, class_id=c.class_id, area_px=c.area_px, area_m2=c.area_m2,

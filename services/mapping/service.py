@@ -45,6 +45,7 @@ from shared_schema.keys import (
 from .closelook import CloseLook, CloseLookConfig
 from .fusion import SemanticVoxelMap, label_points
 from .hazards import HazardConfig, SiteWatch
+from .lidarlock import LidarLock, LidarLockConfig, LockFix
 from .lio.pipeline import LioConfig, LioPipeline
 from .lio.registration import RegistrationConfig
 from .sites import SiteSearchConfig, SiteSearchResult, search_sites
@@ -224,6 +225,26 @@ class CloseLookSettings(StrictModel):
         return CloseLookConfig(**d)
 
 
+_LL = LidarLockConfig()
+
+
+class LidarLockSettings(StrictModel):
+    """The LiDAR lock (lidarlock.py): in FINAL each sweep registered against the sweeps of the
+    last seconds before it, so flight can take the autopilot's walk since the site was chosen out
+    of its position (published on mapping/odometry as lock_offset_m, lock_std_m)."""
+
+    # defaults are LidarLockConfig's own (one place to tune them); the bounds are the loader's
+    enabled: bool = True
+    reference_s: float = Field(_LL.reference_s, gt=0, le=30)
+    min_information_per_m: float = Field(_LL.min_information_per_m, gt=0)
+    max_offset_m: float = Field(_LL.max_offset_m, gt=0)
+    walk_m_sqrt_s: float = Field(_LL.walk_m_sqrt_s, gt=0)
+    error_inflation: float = Field(_LL.error_inflation, ge=1)
+
+    def core(self) -> LidarLockConfig:
+        return LidarLockConfig(**self.model_dump(exclude={"enabled"}))
+
+
 class MappingConfig(ServiceConfig):
     calibration: str | None = None  # TOML (deploy/calibration); None: identity extrinsics
     lio: LioSettings = Field(default_factory=LioSettings)
@@ -232,7 +253,7 @@ class MappingConfig(ServiceConfig):
     snapshot: SnapshotSettings = Field(default_factory=SnapshotSettings)
     hazards: HazardSettings = Field(default_factory=HazardSettings)
     close_look: CloseLookSettings = Field(default_factory=CloseLookSettings)
-
+    lidar_lock: LidarLockSettings = Field(default_factory=LidarLockSettings)
 
 
 def next_search_radius(radius_m: float, elapsed_s: float, settings: SitesSettings) -> float:
@@ -328,6 +349,9 @@ class MappingService(Service):
         self.T_body_camera = self.calib.matrix("T_body_camera")
         self.site_config = SiteSearchConfig.from_dict(dict(cfg.sites.search))
         self.close_look = CloseLook(cfg.close_look.core(self.site_config.candidate_radius_m))
+        self.lidar_lock = LidarLock(cfg.lidar_lock.core())
+        self._lock_counts: dict[str, int] = {}
+        self._lock_tried = False  # the lock was started (or tried) in this FINAL
         self.lio = LioPipeline(self._lio_config())
         self.semantic = SemanticVoxelMap(cfg.fusion.voxel_size_m, max_voxels=cfg.fusion.max_voxels)
         self.poses = PoseHistory()
@@ -405,6 +429,7 @@ class MappingService(Service):
         self._watch = None
         self._lingering = []
         self.close_look.reset()
+        self.lidar_lock.clear()
         self._map_gen += 1
         self.stats.count("map_resets")
 
@@ -462,6 +487,7 @@ class MappingService(Service):
         self.stats.set("semantic_voxels", len(self.semantic))
         self.stats.set("semantic_capacity", self.semantic.capacity)
         self.poses.add(res.stamp_ns, res.T_map_body)
+        fix = self._lock(res)
         odo = msg.Odometry(stamp_ns=int(res.stamp_ns), frame_id="map", child_frame_id="body",
                            position_m=res.position_m, quat_xyzw=res.quat_xyzw,
                            velocity_mps=np.asarray(res.velocity_map_m_s, float),
@@ -472,7 +498,9 @@ class MappingService(Service):
                            # not see, or, with lio.prior_axes "xy_yaw", left to the prior)
                            degenerate=bool(res.degenerate and not res.prior_used),
                            degenerate_axes=[_LIO_AXIS_NAMES.get(a, a) for a in res.degenerate_axes],
-                           n_features=int(res.n_features))
+                           n_features=int(res.n_features),
+                           lock_offset_m=None if fix is None or fix.offset_m is None else fix.offset_m,
+                           lock_std_m=None if fix is None or fix.offset_m is None else float(fix.std_m))
         self.pub_odo.put(odo)
         self._last_odo = odo
         if res.map_rebuilt:
@@ -482,6 +510,7 @@ class MappingService(Service):
             self._watch = None
             self._lingering = []
             self.close_look.reset()
+            self.lidar_lock.clear()  # its sweeps are of the old frame
             self.stats.count("site_map_dropped_lio_rebuilt")
             self._map_gen += 1
             log.warning("LIO map rebuilt after refused registrations: site map dropped")
@@ -494,6 +523,37 @@ class MappingService(Service):
         labels = self._fuse(res.points_map, res.T_map_body, int(res.stamp_ns))
         self._watch_site(res.points_map, labels, res.T_map_body[:3, 3], int(res.stamp_ns))
         self._look(res.points_map, res.T_map_body[:3, 3])
+
+    def _lock(self, res) -> LockFix | None:
+        """The LiDAR lock, per registered sweep: out of FINAL the sweep is remembered for a
+        reference; when FINAL starts the reference is built and every sweep is measured."""
+        if not self.config.lidar_lock.enabled or res.rejected:
+            return None
+        lock = self.lidar_lock
+        try:
+            if self._phase() != "FINAL":
+                if lock.active:
+                    lock.stop()
+                self._lock_tried = False
+                lock.remember(int(res.stamp_ns), res.points_map)
+                return None
+            if not lock.active:
+                if self._lock_tried:  # once per FINAL: none remembered (FINAL from the start)
+                    return None
+                self._lock_tried = True
+                if not lock.start(wait=False):  # built on its own thread: the sweeps go on
+                    return None
+            fix = lock.add_sweep(int(res.stamp_ns), res.points_map, res.T_map_body[:3, 3])
+        except Exception as e:  # a lock that fails is reported; the sweep goes on as without it
+            self.stats.drop("lidar_lock_error", repr(e))
+            lock.stop()
+            return None
+        for k, v in lock.counts.items():
+            d = v - self._lock_counts.get(k, 0)
+            if d > 0:
+                self.stats.count(f"lidar_lock:{k}", d)
+            self._lock_counts[k] = v
+        return fix
 
     def _look(self, points_map: np.ndarray, vehicle_xyz: np.ndarray) -> None:
         """The close look at the site flight is descending onto (closelook.py), per sweep."""

@@ -131,6 +131,18 @@ def test_non_finite_rejected_where_not_allowed():
         decode(_pack(tele_d))
 
 
+def test_odometry_lock_fields_round_trip_and_an_offset_needs_its_std():
+    args = (1, "map", "body", np.zeros(3), np.array([0, 0, 0, 1.0]), np.zeros(3), np.zeros(3), np.eye(6), False, [], 10)
+    back = decode(encode(m.Odometry(*args, lock_offset_m=np.array([0.03, -0.01]), lock_std_m=0.012)))
+    assert np.allclose(back.lock_offset_m, [0.03, -0.01]) and back.lock_std_m == 0.012
+    assert decode(encode(m.Odometry(*args))).lock_offset_m is None  # older senders: no lock
+    for std in (None, 0.0, -1.0):
+        with pytest.raises(SchemaError, match="lock_std_m"):
+            decode(encode(m.Odometry(*args, lock_offset_m=np.zeros(2), lock_std_m=std)))
+    with pytest.raises(SchemaError, match="lock_offset_m: non-finite"):
+        decode(encode(m.Odometry(*args, lock_offset_m=np.array([np.inf, 0.0]), lock_std_m=0.01)))
+
+
 def test_arrays_decode_without_copy():
     xyz = np.random.default_rng(0).normal(size=(60_000, 3)).astype("f4")
     wire = m.PointCloud(1, 1, "lidar", xyz, np.zeros(60_000, "f4"), np.zeros(60_000, "i4"),

@@ -7,7 +7,8 @@ ground the simulator's truth calls safe, close to the site the mission chose.
 About one to two minutes on the 2-core CI machine. The touchdown goal of the 30-trial
 evaluation (0.05 m) is in BENCHMARKS.md; this test holds the physical envelope of a landing
 that did not go wrong: on safe ground, within the site margin (0.2 m) and the simulated GNSS
-walk of the chosen site, with the ground lock on and used, gently.
+walk of the chosen site, with the LiDAR lock (on by default) and the ground lock (off by
+default, on here) used, gently.
 """
 
 from __future__ import annotations
@@ -44,6 +45,10 @@ def test_short_closed_loop_lands_on_safe_ground(tmp_path):
     assert res.dist_to_chosen_m is not None and res.gnss_drift_m is not None, detail
     used = res.ground_lock.get("flight", {}).get("ground_lock_used", 0)
     assert used >= 10, f"the ground lock was used on {used} frames ({res.ground_lock}): {detail}"
+    # the LiDAR lock (mapping's registration of FINAL's sweeps against those before it; the tree
+    # and the car 15-20 m off hold x and y) comes before the ground lock where it is sure
+    used = res.ground_lock.get("flight", {}).get("lidar_lock_used", 0)
+    assert used >= 10, f"the LiDAR lock was used on {used} sweeps ({res.ground_lock}): {detail}"
     walk = float(np.hypot(*res.gnss_drift_m))
     assert res.dist_to_chosen_m <= 0.2 + walk, f"{res.dist_to_chosen_m:.3f} m from the chosen site (the GNSS " \
                                                f"walked {walk:.3f} m): {detail}"

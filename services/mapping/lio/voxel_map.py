@@ -233,6 +233,18 @@ class VoxelMap:
         valid = dbest < max_dist_m
         return nrm[ar, best], cen[ar, best], valid
 
+    def own_planes(self, pts_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The usable plane of each point's own voxel (one lookup, not ``match_planes``' seven).
+
+        Returns ``(normal (N,3), usable (N,) bool)``; normals are zero where not usable."""
+        n = pts_map.shape[0]
+        if n == 0 or self.n == 0:
+            return np.zeros((n, 3)), np.zeros(n, bool)
+        rows = self._find(pack_keys(np.floor(pts_map / self.voxel_m).astype(np.int64)))
+        rows_c = np.maximum(rows, 0)
+        usable = (rows >= 0) & self.plane_ok[rows_c]
+        return np.where(usable[:, None], self.normal[rows_c], 0.0), usable
+
     def points(self) -> np.ndarray:
         """All stored points, (M,3) float32, m, map frame."""
         if self.n == 0:

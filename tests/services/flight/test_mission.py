@@ -116,6 +116,9 @@ class Rig:
         v = self.vehicle
         return M.Telemetry(self.t, v.pos.copy(), v.vel.copy(), v.yaw, v.armed, v.in_air, not v.in_air, v.battery)
 
+    def odometry(self) -> M.Odometry:
+        return M.Odometry(self.t, self.vehicle.pos + self.odom_offset, self.vehicle.yaw)
+
     def alive(self, *names: str, alive: bool = True) -> None:
         for n in names:
             self.send(M.ServiceAlive(self.t, n, alive))
@@ -126,7 +129,7 @@ class Rig:
         self.t = round(self.t + self.dt, 9)
         out += self.send(self.telemetry())
         if self.odom:
-            out += self.send(M.Odometry(self.t, self.vehicle.pos + self.odom_offset, self.vehicle.yaw))
+            out += self.send(self.odometry())
         for f in self.periodic:
             ev = f(self)
             if ev is not None:
@@ -1683,6 +1686,8 @@ def test_every_phase_times_out(setup, phase, field, expect):
         M.Telemetry(1.0, np.array([np.nan, 0, 0]), np.zeros(3), 0.0, False, False, True, 0.9),
         M.Telemetry(1.0, np.zeros(2), np.zeros(3), 0.0, False, False, True, 0.9),
         M.Odometry(1.0, np.array([0, np.inf, 0]), 0.0),
+        M.Odometry(1.0, np.zeros(3), 0.0, lock_offset=np.array([np.nan, 0.0]), lock_std_m=0.01),
+        M.Odometry(1.0, np.zeros(3), 0.0, lock_offset=np.zeros(2), lock_std_m=None),
         M.Track(1.0, "TRACKING", np.array([np.nan, 1.0])),
         M.Track(1.0, "FLYING", None),
         M.Hazard(1.0, "ghost", np.zeros(3)),
@@ -1933,3 +1938,64 @@ def test_a_lock_frame_that_jumps_is_not_used_and_a_chain_that_stays_off_is_resta
     assert np.allclose(r.mission._lock_corr, corr, atol=0.01), "the new chain carries the correction held"
     off = _land(r) if r.phase == M.FINAL else float(np.linalg.norm(r.vehicle.pos[:2] - r.target))
     assert off < 0.03, off
+
+
+class LidarWalk(WalkingEstimate):
+    """The estimate walks as in WalkingEstimate, and so does the LIO frame held to it (its
+    odometry is the estimate's position plus the frames' offset); mapping's LiDAR lock reports
+    the walk since FINAL began (``lock_offset`` = minus the walk, plus ``lock_error``) with
+    ``lock_std`` from FINAL's start on. No ground lock."""
+
+    def __init__(self, cfg, walk_m_s: float = 0.02, lock_std: float = 0.01, **kw) -> None:
+        super().__init__(cfg, walk_m_s=walk_m_s, lock=False, **kw)
+        self.lock_std = lock_std
+        self.lock_error = np.zeros(2)
+
+    def odometry(self) -> M.Odometry:
+        pos = self.vehicle.pos + self.odom_offset + self.walk()
+        if self.phase != M.FINAL or self.t_walk is None:
+            return M.Odometry(self.t, pos, self.vehicle.yaw)
+        return M.Odometry(self.t, pos, self.vehicle.yaw, lock_offset=-self.walk()[:2] + self.lock_error,
+                          lock_std_m=self.lock_std)
+
+
+@pytest.mark.parametrize("on", [True, False])
+def test_the_lidar_lock_takes_the_walk_out_of_the_touchdown(on):
+    # the estimate and the LIO frame walk 2 cm/s east through FINAL: flying on them lands that
+    # far west of the site; with mapping's lock taken, on the site
+    r = LidarWalk(M.MissionConfig(**FAST, lidar_lock=on), odom_offset=(3.0, -2.0, 0.0))
+    off = _land(r)
+    walked = float(np.linalg.norm(r.walk()))
+    assert walked > 0.2, f"the estimate walked only {walked:.2f} m"
+    if on:
+        assert off < 0.03, f"touched down {off:.3f} m off the site with the lock (the estimate walked {walked:.2f} m)"
+        assert r.mission.lidar_lock_counts.get("used", 0) > 50
+    else:
+        assert off > 0.6 * walked, f"{off:.3f} m off without the lock: the walk should show"
+        assert not r.mission.lidar_lock_counts
+
+
+def test_an_unsure_lidar_lock_is_held_not_taken_and_a_large_one_refused():
+    r = LidarWalk(M.MissionConfig(**FAST), walk_m_s=0.0)
+    r.to_phase(M.FINAL)
+    r.lock_error = np.array([0.0, 0.04])
+    r.run_until(lambda r: r.mission.lidar_lock_counts.get("used", 0) >= 5, max_s=200, what="lock in use")
+    held = r.mission._lidar_corr.copy()
+    assert np.allclose(held, [0.0, 0.04])
+    r.run(0.5)
+    assert np.allclose(r.mission.state().lock_correction_m, held), "reported as the correction in use"
+    r.lock_std, r.lock_error = 0.2, np.array([0.0, 0.25])  # over open ground: the lock only predicts
+    r.run(1.0)
+    assert r.mission.lidar_lock_counts.get("unsure", 0) >= 9 and np.allclose(r.mission._lidar_corr, held)
+    r.lock_std = 0.01
+    out = []
+    for _ in range(10):  # the offset creeps past the site's margin
+        r.lock_error = r.lock_error + [0.0, 0.02]
+        out += r.tick()
+    assert r.mission.lidar_lock_counts.get("correction_too_large") == 1 and r.mission._lidar_corr is None
+    assert any("LiDAR lock" in c.text for c in r.of(M.Notice, out))
+    n_used = r.mission.lidar_lock_counts["used"]
+    r.lock_error = np.zeros(2)
+    r.run(1.0)
+    assert r.mission.lidar_lock_counts["used"] == n_used, "refused for the rest of this FINAL"
+    assert r.phase in (M.FINAL, M.LANDED, M.DISARMED)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import threading
 import time
@@ -59,6 +60,27 @@ def mapping(tmp_path, client_settings):
     svc.request_stop()
     t.join(timeout=10)
     assert not t.is_alive()
+
+
+@contextlib.contextmanager
+def _flight_states(bus, phase):
+    """flight/state at 5 Hz, as the flight service sends it, in the phase ``phase()`` says."""
+    pub_state = bus.publisher(FLIGHT_STATE)
+    stop = threading.Event()
+
+    def state():
+        while not stop.is_set():
+            pub_state.put(m.FlightState(time.time_ns(), phase(), "SELECT", "test", 1.0, 10.0, np.zeros(3),
+                                        target_class_id=PAVED))
+            stop.wait(0.2)
+
+    th = threading.Thread(target=state, daemon=True)
+    th.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        th.join(timeout=2)
 
 
 def _box_to_segment_m(lo, hi, a, b) -> float:
@@ -211,23 +233,9 @@ def test_the_final_descent_keeps_the_labels_of_the_mapping_altitude(mapping, cli
         bus = Bus(s, keys)
         maps = Fifo(100)
         bus.subscribe(MAPPING_MAP, maps.put)
-        pub_state = bus.publisher(FLIGHT_STATE)
-        stop = threading.Event()
-
-        def state():  # flight's 5 Hz flight/state, as the flight service sends it
-            while not stop.is_set():
-                pub_state.put(m.FlightState(time.time_ns(), phase, "SELECT", "test", 1.0, 10.0, np.zeros(3),
-                                            target_class_id=PAVED))
-                stop.wait(0.2)
-
-        th = threading.Thread(target=state, daemon=True)
-        th.start()
-        try:
+        with _flight_states(bus, lambda: phase):
             synth.publish_descent(bus, traj, world, K, PAVED, label_below=(7.5, BUILDING))
             time.sleep(1.5)
-        finally:
-            stop.set()
-            th.join(timeout=2)
         snaps = maps.drain()
         assert snaps, "no map snapshot"
         snap = snaps[-1]
@@ -373,3 +381,42 @@ def test_the_search_radius_keeps_a_big_maps_search_within_its_budget():
     assert next_search_radius(12.0, float("nan"), s) == 30.0
     with pytest.raises(ValueError):
         SitesSettings(search_radius_m=8.0)  # under the 10 m floor
+
+
+def test_the_lidar_lock_measures_in_final_from_the_sweeps_before_it(mapping, client_settings):
+    """Flight in MAP for the first 3 s of a descent over boxes, then FINAL: the odometry carries
+    no lock before FINAL and one after, built from the sweeps of the 3 s before (lidar_lock:
+    started once) and measured on every sweep. The LIO here holds no prior; its frame moves a few
+    cm against the truth on its own (6 cm over the reference sweeps themselves, so the reference
+    is their blend), and the lock must follow that move within 4 cm. The lock's accuracy against
+    rendered sweeps is test_lidarlock's; this is the service's wiring."""
+    keys = Keys("mp")
+    traj = synth.Trajectory(t_hover=0.5, t_end=6.5, z0=10.0, z_end=3.0, dx=2.0, dy=0.5, yaw_end=0.2)
+    world = synth.cluttered_world(seed=3)
+    with open_session(client_settings) as s:
+        bus = Bus(s, keys)
+        odo = Fifo(1000)
+        bus.subscribe(MAPPING_ODOMETRY, odo.put)
+        t_final = time.monotonic() + 1.0 + 3.3  # publish_descent waits 1 s, then 10 sweeps/s
+        with _flight_states(bus, lambda: "FINAL" if time.monotonic() >= t_final else "MAP"):
+            synth.publish_descent(bus, traj, world, K, PAVED)
+            time.sleep(1.0)
+        odos = odo.drain()
+    locked = [o for o in odos if o.lock_offset_m is not None]
+    first = next(i for i, o in enumerate(odos) if o.lock_offset_m is not None)
+    assert first >= 15 and all(o.lock_offset_m is not None for o in odos[first:]), first  # not before FINAL
+    assert len(locked) >= 20, f"{len(locked)} of {len(odos)} sweeps locked"
+    # the LIO's error against the truth (the map frame's origin is the start pose, yaw 0 as the
+    # truth's): what the lock should add is its mean over the reference sweeps less its own now
+    t = np.array([o.stamp_ns for o in odos]) / 1e9
+    est = np.array([o.position_m for o in odos])
+    _, p_true = traj.pose(t)
+    err = (est - est[0]) - (p_true - p_true[0])
+    t_ref = t[first]
+    ref = err[(t >= t_ref - 3.0) & (t < t_ref)].mean(axis=0)
+    truth = (ref - err[first:])[:, :2]
+    off = np.array([o.lock_offset_m for o in locked])
+    assert np.max(np.hypot(*(off - truth).T)) < 0.04, np.column_stack([off, truth]).round(3)
+    assert all(0 < o.lock_std_m < 0.05 for o in locked[5:])
+    counts = mapping.stats.snapshot()[0]
+    assert counts.get("lidar_lock:started") == 1 and counts.get("lidar_lock:measured", 0) >= 20, counts
