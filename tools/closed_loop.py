@@ -510,7 +510,7 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
         any_safe_site_exists=bool(safemap.safe.any()), aborts=aborts, duration_s=round(duration, 1), drops=drops,
         rates_hz={k: {t: round(v, 2) for t, v in h.rates_hz.items()} for k, h in health.items()}, out_dir=str(out),
         ground_lock={k: {c: n for c, n in h.counters.items() if c.startswith(("ground_lock", "lidar_lock"))}
-                     for k, h in health.items() if k in ("vision", "flight")})
+                     for k, h in health.items() if k in ("vision", "flight", "mapping")})
 
 
 def _picture(out: Path, opts: TrialOptions, w: _Watch, res: TrialResult, px_per_m: float = 4.0, half_m: float = 60.0) -> None:

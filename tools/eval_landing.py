@@ -81,6 +81,13 @@ def report(results: list[dict]) -> str:
                      + (f" ({np.mean([r['ground_lock']['flight']['lidar_lock_used'] for r in lidar]):.0f} sweeps each "
                         "on average); it takes the walk out where it holds, so the next line's walk taken out "
                         "over-corrects there" if lidar else ""))
+        why: dict[str, int] = {}
+        for r in landed:  # mapping's side: what became of the FINAL sweeps
+            for k, n in (r.get("ground_lock") or {}).get("mapping", {}).items():
+                why[k.split(":", 1)[-1]] = why.get(k.split(":", 1)[-1], 0) + n
+        if why:
+            lines.append("LiDAR lock sweeps (mapping, all landings): "
+                         + ", ".join(f"{k} {n}" for k, n in sorted(why.items(), key=lambda kv: -kv[1])))
     if own.size:
         lines.append(f"same with the autopilot's GNSS walk over the landing taken out (the system's own error): "
                      f"mean {own.mean():.3f} m, variance {own.var():.4f} m^2, max {own.max():.3f} m; "

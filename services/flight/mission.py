@@ -1216,7 +1216,9 @@ class Mission:
         if std_m > c.lidar_lock_max_std_m:
             self._lidar_count("unsure")
             return
-        n = float(np.linalg.norm(off))
+        # what FINAL's position moves by against flying on the offset held since FINAL began
+        live, held = self._lio_offset(), self._final_offset
+        n = float(np.linalg.norm(off + (live[:2] - held[:2] if live is not None and held is not None else 0.0)))
         if n > c.lidar_lock_max_correction_m:
             self._lidar_count("correction_too_large")
             self._notice("warning", f"LiDAR lock would move FINAL's position {n:.2f} m: dropped, "

@@ -60,6 +60,12 @@ class LidarLockConfig:
     max_offset_m: float = 0.5  # a larger offset is a wrong match, not the walk: sweep refused
     gate_sigmas: float = 4.0  # innovations beyond this many standard deviations are refused
     min_yaw_information: float = 1e4  # below (1/rad^2 units) the yaw is left out of the solve
+    # sweeps from farther than this from where the reference was seen (the vehicle's mean
+    # position over it), or from higher above it than max_climb_m, are not measured: the view
+    # changes and the planes are matched to other parts of the same things. The evaluation's
+    # FINAL that climbed 20 m to transit 18 m drew a 0.3 m lock out of a 6 cm walk (session 19)
+    max_distance_m: float = 8.0
+    max_climb_m: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -84,13 +90,14 @@ class LidarLock:
     def __init__(self, settings: LidarLockConfig | None = None, seed: int = 0) -> None:
         self.s = settings or LidarLockConfig()
         self._rng = np.random.default_rng(seed)
-        self._recent: deque[tuple[int, np.ndarray]] = deque()
+        self._recent: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
         self.ref: VoxelMap | None = None
         self.counts: Counter = Counter()
         self._x: np.ndarray | None = None  # offset (2,)
         self._P = np.zeros((2, 2))
         self._t_ns: int | None = None
         self._gen = 0
+        self.ref_xyz = np.zeros(3)  # the vehicle's mean position over the reference sweeps
         self._building: threading.Thread | None = None
         self._mu = threading.Lock()
 
@@ -100,15 +107,17 @@ class LidarLock:
         return self._building is not None
 
     # ---- reference ---------------------------------------------------------------------
-    def remember(self, stamp_ns: int, points_map: np.ndarray) -> None:
-        """Keep (a random subset of) a sweep's points in the map frame, for a later reference."""
+    def remember(self, stamp_ns: int, points_map: np.ndarray, vehicle_xyz: np.ndarray) -> None:
+        """Keep (a random subset of) a sweep's points in the map frame, and where the vehicle was
+        (map frame), for a later reference."""
         pts = np.asarray(points_map, np.float32)
-        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
+        pos = np.asarray(vehicle_xyz, np.float64).reshape(-1)
+        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0 or pos.shape != (3,) or not np.all(np.isfinite(pos)):
             return
         n = self.s.reference_points_per_sweep
         if pts.shape[0] > n:
             pts = pts[self._rng.choice(pts.shape[0], n, replace=False)]
-        self._recent.append((int(stamp_ns), pts))
+        self._recent.append((int(stamp_ns), pts, pos.copy()))
         while self._recent and self._recent[0][0] < stamp_ns - int(self.s.reference_s * 1e9):
             self._recent.popleft()
 
@@ -122,8 +131,9 @@ class LidarLock:
         if not self._recent:
             self.counts["no_reference"] += 1
             return False
-        pts = [p for _, p in self._recent]
+        pts = [p for _, p, _ in self._recent]
         n_sweeps = len(pts)
+        self.ref_xyz = np.mean([v for _, _, v in self._recent], axis=0)  # where it was seen from
         self._building = threading.Thread(target=self._build, args=(pts, n_sweeps, self._gen), name="lidar-lock",
                                           daemon=True)
         self._building.start()
@@ -177,7 +187,12 @@ class LidarLock:
             self.counts["building"] += 1
             return self._fix(stamp_ns, False, "building")
         self._predict(int(stamp_ns))
-        z = self._measure(np.asarray(points_map, np.float64), np.asarray(vehicle_xyz, np.float64).reshape(3))
+        pos = np.asarray(vehicle_xyz, np.float64).reshape(3)
+        if (float(np.hypot(*(pos[:2] - self.ref_xyz[:2]))) > self.s.max_distance_m
+                or pos[2] - self.ref_xyz[2] > self.s.max_climb_m):
+            self.counts["out_of_reference"] += 1
+            return self._fix(stamp_ns, False, "out_of_reference")
+        z = self._measure(np.asarray(points_map, np.float64), pos)
         if isinstance(z, str):
             self.counts[z] += 1
             return self._fix(stamp_ns, False, z)

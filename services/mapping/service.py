@@ -239,6 +239,8 @@ class LidarLockSettings(StrictModel):
     min_information_per_m: float = Field(_LL.min_information_per_m, gt=0)
     max_offset_m: float = Field(_LL.max_offset_m, gt=0)
     walk_m_sqrt_s: float = Field(_LL.walk_m_sqrt_s, gt=0)
+    max_distance_m: float = Field(_LL.max_distance_m, gt=0)  # from where the reference was seen
+    max_climb_m: float = Field(_LL.max_climb_m, ge=0)  # ... and above it
     error_inflation: float = Field(_LL.error_inflation, ge=1)
 
     def core(self) -> LidarLockConfig:
@@ -526,16 +528,19 @@ class MappingService(Service):
 
     def _lock(self, res) -> LockFix | None:
         """The LiDAR lock, per registered sweep: out of FINAL the sweep is remembered for a
-        reference; when FINAL starts the reference is built and every sweep is measured."""
+        reference; when FINAL starts the reference is built and every sweep is measured, through a
+        HOLD within FINAL too (the flight resumes FINAL with the correction it held)."""
         if not self.config.lidar_lock.enabled or res.rejected:
             return None
         lock = self.lidar_lock
+        phase = self._phase()
         try:
-            if self._phase() != "FINAL":
+            # a HOLD in FINAL (a failsafe, the operator) keeps the lock: FINAL resumes in its frame
+            if phase != "FINAL" and not (phase == "HOLD" and lock.active):
                 if lock.active:
                     lock.stop()
                 self._lock_tried = False
-                lock.remember(int(res.stamp_ns), res.points_map)
+                lock.remember(int(res.stamp_ns), res.points_map, res.T_map_body[:3, 3])
                 return None
             if not lock.active:
                 if self._lock_tried:  # once per FINAL: none remembered (FINAL from the start)

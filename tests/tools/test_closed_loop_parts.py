@@ -77,6 +77,14 @@ def test_report_computes_table2_figures():
     assert "mean 0.020 m, variance 0.0001" in text, text
     assert "on safe ground: 2 of 2" in text and "not landed: 1" in text
     assert "own error): mean 0.010 m" in text and "walk: mean 0.200 m, max 0.300 m" in text, text
+    assert "LiDAR lock used in 0 of 2 landings" in text and "LiDAR lock sweeps" not in text, text
+    # the LiDAR lock: flight's landings that used it, and mapping's sweeps by what became of them
+    rs[0]["ground_lock"] = {"flight": {"lidar_lock_used": 40},
+                            "mapping": {"lidar_lock:measured": 50, "lidar_lock:unobservable": 7}}
+    rs[1]["ground_lock"] = {"mapping": {"lidar_lock:unobservable": 90, "lidar_lock:started": 1}}
+    text = report(rs)
+    assert "LiDAR lock used in 1 of 2 landings (40 sweeps each on average)" in text, text
+    assert "LiDAR lock sweeps (mapping, all landings): unobservable 97, measured 50, started 1" in text, text
     # a person sent into the site: aborted, and how long after they entered its clear radius
     intr = dict(base, outcome="landed", touchdown_safe=True, dist_to_chosen_m=0.02, scenario="default",
                 intrusion={"sent_s": 50.0, "enters_site_s": 51.5, "abort_s": 52.0, "abort_after_entry_s": 0.5,

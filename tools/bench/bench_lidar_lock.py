@@ -78,7 +78,7 @@ def run_flight(world: str, seed: int = 11, cache: str | None = None,
         err = res.T_map_body[:3, 3] - T[:3, 3]  # where the LIO (and the sweep) is off the truth
         t_s = t_end * 1e-9
         if t_s < DESCENT_START_S:
-            lock.remember(res.stamp_ns, res.points_map)
+            lock.remember(res.stamp_ns, res.points_map, res.T_map_body[:3, 3])
             if t_s >= DESCENT_START_S - lock.s.reference_s:
                 ref_err.append(err)
             continue

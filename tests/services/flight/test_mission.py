@@ -1999,3 +1999,22 @@ def test_an_unsure_lidar_lock_is_held_not_taken_and_a_large_one_refused():
     r.run(1.0)
     assert r.mission.lidar_lock_counts["used"] == n_used, "refused for the rest of this FINAL"
     assert r.phase in (M.FINAL, M.LANDED, M.DISARMED)
+
+
+def test_a_lidar_lock_that_follows_the_lio_frame_moving_is_not_refused():
+    # the LIO frame moves 0.35 m off the autopilot's in FINAL (its x and y held loosely) and the
+    # lock, measured on the LIO's sweeps, says so: what FINAL's position moves by is the walk
+    # (zero here), not the lock's 0.35 m, so it is taken and the touchdown is on the site
+    class Shifted(LidarWalk):
+        def odometry(self):
+            o = super().odometry()
+            if o.lock_offset is None:
+                return o
+            s = min(0.35, 0.05 * (self.t - self.t_walk))
+            return dataclasses.replace(o, position_map=o.position_map + [s, 0.0, 0.0],
+                                       lock_offset=o.lock_offset - [s, 0.0])
+
+    r = Shifted(M.MissionConfig(**FAST), walk_m_s=0.0, odom_offset=(3.0, -2.0, 0.0))
+    off = _land(r)
+    assert not r.mission.lidar_lock_counts.get("correction_too_large"), r.mission.lidar_lock_counts
+    assert r.mission.lidar_lock_counts.get("used", 0) > 50 and off < 0.03, (off, r.mission.lidar_lock_counts)

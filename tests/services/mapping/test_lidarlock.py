@@ -47,8 +47,8 @@ def _fly(world, scn, walks, heights, yaw_errs, seed=0, per_height=1):
     xy = np.array([scn.start.x_m, scn.start.y_m])
     lock = LidarLock(LidarLockConfig(), seed=seed)
     for k in range(10):
-        pts, _ = _sweep(world, lidar, xy, 10.0, walks[0], yaw_errs[0], rng, k)
-        lock.remember(k * 100_000_000, pts)
+        pts, pos = _sweep(world, lidar, xy, 10.0, walks[0], yaw_errs[0], rng, k)
+        lock.remember(k * 100_000_000, pts, pos)
     assert lock.start() and lock.active
     fixes = []
     k = 10
@@ -111,7 +111,7 @@ def _scene(rng, n_ground=20000):
 def _started(rng):
     lock = LidarLock(LidarLockConfig(), seed=1)
     for k in range(5):
-        lock.remember(k * 100_000_000, _scene(rng))
+        lock.remember(k * 100_000_000, _scene(rng), np.array([0.0, 0.0, 8.0]))
     assert lock.start()
     return lock
 
@@ -139,8 +139,9 @@ def test_bad_input_is_dropped_and_counted():
     with pytest.raises(RuntimeError):
         lock.add_sweep(0, _scene(rng), np.zeros(3))
     assert not lock.start() and lock.counts["no_reference"] == 1  # nothing remembered
-    lock.remember(0, np.zeros((0, 3)))
-    lock.remember(0, np.zeros((5, 2)))
+    lock.remember(0, np.zeros((0, 3)), np.zeros(3))
+    lock.remember(0, np.zeros((5, 2)), np.zeros(3))
+    lock.remember(0, _scene(rng), np.array([np.nan, 0.0, 8.0]))
     assert not lock.start()
     lock = _started(rng)
     f = lock.add_sweep(10**9, np.zeros((0, 3)), np.zeros(3))
@@ -157,7 +158,7 @@ def test_the_reference_builds_on_its_own_thread_and_a_stop_drops_it():
     rng = np.random.default_rng(6)
     lock = LidarLock(LidarLockConfig(), seed=2)
     for k in range(20):
-        lock.remember(k * 100_000_000, _scene(rng, n_ground=40000))
+        lock.remember(k * 100_000_000, _scene(rng, n_ground=40000), np.array([0.0, 0.0, 8.0]))
     assert lock.start(wait=False) and lock.active
     f = lock.add_sweep(3 * 10**9, _scene(rng), np.array([0.0, 0.0, 8.0]))
     assert not lock.ready and not f.measured and f.why == "building", "asked at once: still building"
@@ -170,3 +171,16 @@ def test_the_reference_builds_on_its_own_thread_and_a_stop_drops_it():
     lock.stop()  # FINAL left while building
     th.join(timeout=30)
     assert not lock.active and not lock.ready and lock.ref is None, "a build that ends after a stop is dropped"
+
+
+def test_sweeps_from_far_off_or_high_above_the_reference_are_not_measured():
+    """A FINAL that climbs to transit, or reaches a far site: the view is another one."""
+    rng = np.random.default_rng(7)
+    lock = _started(rng)
+    t = 10**9
+    for pos, why in (((0.0, 0.0, 8.0), ""), ((8.5, 0.0, 8.0), "out_of_reference"), ((0.0, 0.0, 10.5), "out_of_reference"),
+                     ((5.0, 5.0, 9.5), ""), ((0.0, 0.0, 1.0), "")):
+        t += 100_000_000
+        f = lock.add_sweep(t, _scene(rng), np.array(pos))
+        assert f.why == why and f.measured == (why == ""), (pos, f)
+    assert lock.counts["out_of_reference"] == 2

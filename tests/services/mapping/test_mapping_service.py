@@ -384,9 +384,9 @@ def test_the_search_radius_keeps_a_big_maps_search_within_its_budget():
 
 
 def test_the_lidar_lock_measures_in_final_from_the_sweeps_before_it(mapping, client_settings):
-    """Flight in MAP for the first 3 s of a descent over boxes, then FINAL: the odometry carries
-    no lock before FINAL and one after, built from the sweeps of the 3 s before (lidar_lock:
-    started once) and measured on every sweep. The LIO here holds no prior; its frame moves a few
+    """Flight in MAP for the first 3 s of a descent over boxes, then FINAL with a HOLD in it: the
+    odometry carries no lock before FINAL and one after, built from the sweeps of the 3 s before
+    (lidar_lock: started once, not again after the HOLD) and measured on every sweep. The LIO here holds no prior; its frame moves a few
     cm against the truth on its own (6 cm over the reference sweeps themselves, so the reference
     is their blend), and the lock must follow that move within 4 cm. The lock's accuracy against
     rendered sweeps is test_lidarlock's; this is the service's wiring."""
@@ -398,13 +398,20 @@ def test_the_lidar_lock_measures_in_final_from_the_sweeps_before_it(mapping, cli
         odo = Fifo(1000)
         bus.subscribe(MAPPING_ODOMETRY, odo.put)
         t_final = time.monotonic() + 1.0 + 3.3  # publish_descent waits 1 s, then 10 sweeps/s
-        with _flight_states(bus, lambda: "FINAL" if time.monotonic() >= t_final else "MAP"):
+
+        def phase():  # MAP, FINAL, a HOLD in FINAL (the lock goes on through it), FINAL
+            dt = time.monotonic() - t_final
+            return "MAP" if dt < 0 else "HOLD" if 1.0 <= dt < 1.6 else "FINAL"
+
+        with _flight_states(bus, phase):
             synth.publish_descent(bus, traj, world, K, PAVED)
             time.sleep(1.0)
         odos = odo.drain()
     locked = [o for o in odos if o.lock_offset_m is not None]
     first = next(i for i, o in enumerate(odos) if o.lock_offset_m is not None)
-    assert first >= 15 and all(o.lock_offset_m is not None for o in odos[first:]), first  # not before FINAL
+    # MAP's sweeps came first and were remembered (how many depends on how far the service lags
+    # the wall clock FINAL starts by), then every sweep is locked
+    assert first >= 5 and all(o.lock_offset_m is not None for o in odos[first:]), first
     assert len(locked) >= 20, f"{len(locked)} of {len(odos)} sweeps locked"
     # the LIO's error against the truth (the map frame's origin is the start pose, yaw 0 as the
     # truth's): what the lock should add is its mean over the reference sweeps less its own now
@@ -420,3 +427,4 @@ def test_the_lidar_lock_measures_in_final_from_the_sweeps_before_it(mapping, cli
     assert all(0 < o.lock_std_m < 0.05 for o in locked[5:])
     counts = mapping.stats.snapshot()[0]
     assert counts.get("lidar_lock:started") == 1 and counts.get("lidar_lock:measured", 0) >= 20, counts
+    assert not counts.get("lidar_lock:no_reference"), counts
