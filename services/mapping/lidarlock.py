@@ -12,9 +12,12 @@ vehicle's pose to be in the site's frame again, filtered over sweeps as a random
 
 Where nothing upright is seen (flat open ground), x and y are not observable: the sweep is
 counted ``unobservable`` and the filter only predicts; the lock reports the offset it holds and
-its growing standard deviation. Offline on rendered FINAL descents (10 m -> 0.5 m) over three
-cluttered worlds the error against the truth was 1-2 cm where the walk since the reference
-was 3-12 cm (``tools/bench/bench_lidar_lock.py``, BENCHMARKS.md).
+its growing standard deviation. Sweeps seen from another view (over ``max_distance_m`` off or
+``max_climb_m`` above where the reference was seen) or smeared by a sideways crossing (over
+``max_speed_m_s``) are not measured either: there the planes match other parts of the same
+trees and the lock was 7-20 cm off. Offline on rendered FINAL descents (10 m -> 0.5 m) over
+four cluttered worlds the error against the truth was 1.2-2.0 cm on average where the walk
+since the reference was 8.5 cm (``tools/bench/bench_lidar_lock.py``, BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -36,8 +39,12 @@ log = logging.getLogger(__name__)
 class LidarLockConfig:
     """Plain settings (the service's ``[lidar_lock]`` table fills them)."""
 
-    reference_s: float = 3.0  # sweeps of this long before the lock starts make the reference
-    reference_points_per_sweep: int = 20_000  # a random subset of each, kept until then
+    # the sweeps of this long before the lock starts make the reference: the site was mapped
+    # and chosen over MAP's hover and the end of APPROACH (the evaluation takes the site's true
+    # place from the LIO's error over the same 10 s). Over 3 s the evaluation's landings were
+    # 1 cm further off that place (session 19; the walk moves the frame 2-6 cm in those 10 s)
+    reference_s: float = 10.0
+    reference_points_per_sweep: int = 20_000  # a random subset of each (24 MB for 10 s at 10 Hz)
     voxel_m: float = 1.0
     plane_max_thickness_m: float = 0.05
     plane_min_spread_m: float = 0.1
@@ -62,10 +69,15 @@ class LidarLockConfig:
     min_yaw_information: float = 1e4  # below (1/rad^2 units) the yaw is left out of the solve
     # sweeps from farther than this from where the reference was seen (the vehicle's mean
     # position over it), or from higher above it than max_climb_m, are not measured: the view
-    # changes and the planes are matched to other parts of the same things. The evaluation's
-    # FINAL that climbed 20 m to transit 18 m drew a 0.3 m lock out of a 6 cm walk (session 19)
-    max_distance_m: float = 8.0
+    # changes and the planes are matched to other parts of the same things. In the evaluation
+    # a FINAL that climbed 20 m to transit 18 m drew a 0.3 m lock out of a 6 cm walk, and those
+    # onto sites 7.6 and 10 m off were 8-11 cm off; onto sites 5-6 m off, 1-3 cm (session 19)
+    max_distance_m: float = 6.0
     max_climb_m: float = 2.0
+    # sweeps taken while the vehicle moves faster than this sideways are not measured: on
+    # rendered FINALs that crossed 8 m at up to 1.5 m/s the lock was 7-20 cm off during the
+    # crossing, 1-2 cm on straight descents (tools/bench/bench_lidar_lock.py)
+    max_speed_m_s: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -124,7 +136,7 @@ class LidarLock:
     def start(self, wait: bool = True) -> bool:
         """Build the reference from the sweeps remembered; False (and inactive) with none.
 
-        Building takes ~0.5 s for 30 sweeps on this machine (2-core EPYC): with ``wait=False`` it
+        Building takes ~1.6 s for 100 sweeps on this machine (2-core EPYC): with ``wait=False`` it
         runs on a thread of its own and ``add_sweep`` answers ``building`` until it is done, so
         the caller's sweep loop (odometry, the hazard watch) does not stall as FINAL starts."""
         self.stop()
@@ -179,8 +191,10 @@ class LidarLock:
         self._recent.clear()
 
     # ---- per sweep ---------------------------------------------------------------------
-    def add_sweep(self, stamp_ns: int, points_map: np.ndarray, vehicle_xyz: np.ndarray) -> LockFix:
-        """Measure one sweep (map frame, at the LIO's pose) against the reference and filter."""
+    def add_sweep(self, stamp_ns: int, points_map: np.ndarray, vehicle_xyz: np.ndarray,
+                  vehicle_velocity: np.ndarray | None = None) -> LockFix:
+        """Measure one sweep (map frame, at the LIO's pose) against the reference and filter;
+        ``vehicle_velocity`` (3,) m/s map frame, when given, gates on max_speed_m_s."""
         if not self.active:
             raise RuntimeError("LidarLock.add_sweep before start")
         if self.ref is None:
@@ -192,6 +206,9 @@ class LidarLock:
                 or pos[2] - self.ref_xyz[2] > self.s.max_climb_m):
             self.counts["out_of_reference"] += 1
             return self._fix(stamp_ns, False, "out_of_reference")
+        if vehicle_velocity is not None and float(np.hypot(*np.asarray(vehicle_velocity, float)[:2])) > self.s.max_speed_m_s:
+            self.counts["moving"] += 1
+            return self._fix(stamp_ns, False, "moving")
         z = self._measure(np.asarray(points_map, np.float64), pos)
         if isinstance(z, str):
             self.counts[z] += 1

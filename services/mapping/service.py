@@ -241,6 +241,7 @@ class LidarLockSettings(StrictModel):
     walk_m_sqrt_s: float = Field(_LL.walk_m_sqrt_s, gt=0)
     max_distance_m: float = Field(_LL.max_distance_m, gt=0)  # from where the reference was seen
     max_climb_m: float = Field(_LL.max_climb_m, ge=0)  # ... and above it
+    max_speed_m_s: float = Field(_LL.max_speed_m_s, gt=0)  # sideways, faster: not measured
     error_inflation: float = Field(_LL.error_inflation, ge=1)
 
     def core(self) -> LidarLockConfig:
@@ -548,7 +549,7 @@ class MappingService(Service):
                 self._lock_tried = True
                 if not lock.start(wait=False):  # built on its own thread: the sweeps go on
                     return None
-            fix = lock.add_sweep(int(res.stamp_ns), res.points_map, res.T_map_body[:3, 3])
+            fix = lock.add_sweep(int(res.stamp_ns), res.points_map, res.T_map_body[:3, 3], res.velocity_map_m_s)
         except Exception as e:  # a lock that fails is reported; the sweep goes on as without it
             self.stats.drop("lidar_lock_error", repr(e))
             lock.stop()

@@ -44,9 +44,9 @@ WHITE_M = (0.02, 0.02, 0.04)
 
 
 def run_flight(world: str, seed: int = 11, cache: str | None = None,
-               settings: LidarLockConfig | None = None) -> dict:
+               settings: LidarLockConfig | None = None, manoeuvre: str = "final") -> dict:
     """One flight: per-sweep lock fixes against the truth, and a summary."""
-    spec = FlightSpec(f"final_{world.replace(':', '')}", world, "final", 26.0, seed=seed)
+    spec = FlightSpec(f"{manoeuvre}_{world.replace(':', '')}", world, manoeuvre, 26.0, seed=seed)
     fl = load_or_render(spec, cache)
     p0, R0 = fl.initial_pose()
     # the mapping service's LIO settings (services/mapping/service.py LioSettings)
@@ -85,7 +85,7 @@ def run_flight(world: str, seed: int = 11, cache: str | None = None,
         if not lock.active:
             lock.start()
         t0 = time.perf_counter()
-        fix = lock.add_sweep(res.stamp_ns, res.points_map, res.T_map_body[:3, 3])
+        fix = lock.add_sweep(res.stamp_ns, res.points_map, res.T_map_body[:3, 3], res.velocity_map_m_s)
         ms = (time.perf_counter() - t0) * 1e3
         truth = (np.mean(ref_err, axis=0) - err)[:2]
         rows.append({"t_s": round(t_s, 2), "height_m": round(float(T[2, 3] - p0[2] + 10.0), 2),
@@ -95,7 +95,7 @@ def run_flight(world: str, seed: int = 11, cache: str | None = None,
     errs = np.array([r["lock_err_m"] for r in rows if r["lock_err_m"] is not None])
     walks = np.array([r["walk_m"] for r in rows])
     return {
-        "world": world, "sweeps": len(rows), "measured": sum(r["measured"] for r in rows),
+        "world": world, "manoeuvre": manoeuvre, "sweeps": len(rows), "measured": sum(r["measured"] for r in rows),
         "walk_mean_m": float(walks.mean()), "walk_final_m": float(walks[-1]),
         "lock_err_mean_m": float(errs.mean()) if errs.size else None,
         "lock_err_p95_m": float(np.percentile(errs, 95)) if errs.size else None,
@@ -108,10 +108,10 @@ def run_flight(world: str, seed: int = 11, cache: str | None = None,
 def markdown(results: list[dict]) -> str:
     def f(v):
         return "-" if v is None else f"{v:.3f}"
-    lines = ["| world | sweeps measured | walk mean m | walk at the end m | lock error mean m | p95 m | "
+    lines = ["| flight | sweeps measured | walk mean m | walk at the end m | lock error mean m | p95 m | "
              "at the end m | ms per sweep |", "|---|---|---|---|---|---|---|---|"]
     for r in results:
-        lines.append(f"| {r['world']} | {r['measured']}/{r['sweeps']} | {f(r['walk_mean_m'])} | "
+        lines.append(f"| {r['manoeuvre']}, {r['world']} | {r['measured']}/{r['sweeps']} | {f(r['walk_mean_m'])} | "
                      f"{f(r['walk_final_m'])} | {f(r['lock_err_mean_m'])} | {f(r['lock_err_p95_m'])} | "
                      f"{f(r['lock_err_final_m'])} | {r['ms_median']:.1f} |")
     return "\n".join(lines)
@@ -121,11 +121,13 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--worlds", nargs="+", default=list(WORLDS))
     ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--manoeuvres", nargs="+", default=["final", "final_transit"],
+                    help="final: straight down from 10 m; final_transit: 5 m over, then down")
     ap.add_argument("--cache", default=None, help="folder for rendered flights (npz)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    results = [run_flight(w, args.seed, args.cache) for w in args.worlds]
+    results = [run_flight(w, args.seed, args.cache, manoeuvre=m) for m in args.manoeuvres for w in args.worlds]
     sys.stdout.write(markdown(results) + "\n")
     if args.json:
         with open(args.json, "w") as fh:

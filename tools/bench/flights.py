@@ -80,7 +80,7 @@ class FlightSpec:
 
     name: str
     world: str  # "default", "random:<seed>" or "flat"
-    manoeuvre: str  # descent | final | approach | hover | yaw | aggressive | survey
+    manoeuvre: str  # descent | final | final_transit | approach | hover | yaw | aggressive | survey
     duration_s: float
     seed: int = 0
     world_size_m: float | None = None  # overrides the scenario's world size (small test worlds)
@@ -176,6 +176,15 @@ def _manoeuvre(kind: str, duration_s: float) -> tuple[Callable, Callable, float]
             x = 0.15 * np.sin(2 * math.pi * (t - t0) / 6.0)
             y = 0.10 * np.sin(2 * math.pi * (t - t0) / 9.0)
             return np.stack([e * x, e * y, z], axis=1)
+
+        return rel, zeros, h0
+    if kind == "final_transit":  # FINAL onto a site 5 m off: 4 s of hover at 10 m, then over and down
+        h0 = 10.0
+
+        def rel(t):
+            z = -9.5 * _ramp(t, t0 + 6.0, t1)
+            d = 5.0 * _ramp(t, t0 + 4.0, t0 + 10.0)
+            return np.stack([d * 0.8, d * 0.6, z], axis=1)
 
         return rel, zeros, h0
     if kind == "approach":  # level 1 m/s lateral at 10 m, accelerating over 3 s

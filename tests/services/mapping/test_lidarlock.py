@@ -173,14 +173,19 @@ def test_the_reference_builds_on_its_own_thread_and_a_stop_drops_it():
     assert not lock.active and not lock.ready and lock.ref is None, "a build that ends after a stop is dropped"
 
 
-def test_sweeps_from_far_off_or_high_above_the_reference_are_not_measured():
-    """A FINAL that climbs to transit, or reaches a far site: the view is another one."""
+def test_sweeps_from_far_off_high_above_or_moving_are_not_measured():
+    """A FINAL that climbs to transit, or reaches a far site: the view is another one; and a
+    sweep taken while crossing sideways."""
     rng = np.random.default_rng(7)
     lock = _started(rng)
     t = 10**9
-    for pos, why in (((0.0, 0.0, 8.0), ""), ((8.5, 0.0, 8.0), "out_of_reference"), ((0.0, 0.0, 10.5), "out_of_reference"),
-                     ((5.0, 5.0, 9.5), ""), ((0.0, 0.0, 1.0), "")):
+    for pos, why in (((0.0, 0.0, 8.0), ""), ((6.5, 0.0, 8.0), "out_of_reference"), ((0.0, 0.0, 10.5), "out_of_reference"),
+                     ((4.0, 4.0, 9.5), ""), ((0.0, 0.0, 1.0), "")):
         t += 100_000_000
         f = lock.add_sweep(t, _scene(rng), np.array(pos))
         assert f.why == why and f.measured == (why == ""), (pos, f)
     assert lock.counts["out_of_reference"] == 2
+    f = lock.add_sweep(t + 100_000_000, _scene(rng), np.array([0.0, 0.0, 8.0]), np.array([0.3, 0.2, -0.5]))
+    assert not f.measured and f.why == "moving", f  # 0.36 m/s sideways: the sweep is smeared by the motion
+    f = lock.add_sweep(t + 200_000_000, _scene(rng), np.array([0.0, 0.0, 8.0]), np.array([0.1, 0.1, -0.5]))
+    assert f.measured, f  # descending is not moving sideways

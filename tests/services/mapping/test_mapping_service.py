@@ -391,7 +391,7 @@ def test_the_lidar_lock_measures_in_final_from_the_sweeps_before_it(mapping, cli
     is their blend), and the lock must follow that move within 4 cm. The lock's accuracy against
     rendered sweeps is test_lidarlock's; this is the service's wiring."""
     keys = Keys("mp")
-    traj = synth.Trajectory(t_hover=0.5, t_end=6.5, z0=10.0, z_end=3.0, dx=2.0, dy=0.5, yaw_end=0.2)
+    traj = synth.Trajectory(t_hover=0.5, t_end=6.5, z0=10.0, z_end=3.0, dx=0.8, dy=0.2, yaw_end=0.2)  # 0.26 m/s sideways at most
     world = synth.cluttered_world(seed=3)
     with open_session(client_settings) as s:
         bus = Bus(s, keys)
