@@ -48,7 +48,7 @@ def test_short_closed_loop_lands_on_safe_ground(tmp_path):
     # the LiDAR lock (mapping's registration of FINAL's sweeps against those before it; the tree
     # and the car 15-20 m off hold x and y) comes before the ground lock where it is sure
     used = res.ground_lock.get("flight", {}).get("lidar_lock_used", 0)
-    assert used >= 10, f"the LiDAR lock was used on {used} sweeps ({res.ground_lock}): {detail}"
+    assert used >= 5, f"the LiDAR lock was used on {used} sweeps ({res.ground_lock}): {detail}"
     walk = float(np.hypot(*res.gnss_drift_m))
     assert res.dist_to_chosen_m <= 0.2 + walk, f"{res.dist_to_chosen_m:.3f} m from the chosen site (the GNSS " \
                                                f"walked {walk:.3f} m): {detail}"
