@@ -70,8 +70,9 @@ class LidarLockConfig:
     # sweeps from farther than this from where the reference was seen (the vehicle's mean
     # position over it), or from higher above it than max_climb_m, are not measured: the view
     # changes and the planes are matched to other parts of the same things. In the evaluation
-    # a FINAL that climbed 20 m to transit 18 m drew a 0.3 m lock out of a 6 cm walk, and those
-    # onto sites 7.6 and 10 m off were 8-11 cm off; onto sites 5-6 m off, 1-3 cm (session 19)
+    # (session 19, before this limit) a FINAL that climbed 20 m to transit 18 m drew a 0.3 m
+    # lock out of a 6 cm walk; the two onto sites 7.6 and 10 m off landed 0.18 and 0.10 m from
+    # them, the four onto sites 5-6 m off 0.006-0.067 m
     max_distance_m: float = 6.0
     max_climb_m: float = 2.0
     # sweeps taken while the vehicle moves faster than this sideways are not measured: on
@@ -119,17 +120,25 @@ class LidarLock:
         return self._building is not None
 
     # ---- reference ---------------------------------------------------------------------
-    def remember(self, stamp_ns: int, points_map: np.ndarray, vehicle_xyz: np.ndarray) -> None:
+    def remember(self, stamp_ns: int, points_map: np.ndarray, vehicle_xyz: np.ndarray,
+                 vehicle_velocity: np.ndarray | None = None) -> None:
         """Keep (a random subset of) a sweep's points in the map frame, and where the vehicle was
-        (map frame), for a later reference."""
+        (map frame), for a later reference; not one taken while crossing faster than
+        max_speed_m_s (smeared by the motion, as a sweep to measure would be)."""
         pts = np.asarray(points_map, np.float32)
         pos = np.asarray(vehicle_xyz, np.float64).reshape(-1)
         if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0 or pos.shape != (3,) or not np.all(np.isfinite(pos)):
+            return
+        if vehicle_velocity is not None and float(np.hypot(*np.asarray(vehicle_velocity, float)[:2])) > self.s.max_speed_m_s:
+            self._trim(stamp_ns)
             return
         n = self.s.reference_points_per_sweep
         if pts.shape[0] > n:
             pts = pts[self._rng.choice(pts.shape[0], n, replace=False)]
         self._recent.append((int(stamp_ns), pts, pos.copy()))
+        self._trim(stamp_ns)
+
+    def _trim(self, stamp_ns: int) -> None:
         while self._recent and self._recent[0][0] < stamp_ns - int(self.s.reference_s * 1e9):
             self._recent.popleft()
 
@@ -193,15 +202,15 @@ class LidarLock:
     # ---- per sweep ---------------------------------------------------------------------
     def add_sweep(self, stamp_ns: int, points_map: np.ndarray, vehicle_xyz: np.ndarray,
                   vehicle_velocity: np.ndarray | None = None) -> LockFix:
-        """Measure one sweep (map frame, at the LIO's pose) against the reference and filter;
-        ``vehicle_velocity`` (3,) m/s map frame, when given, gates on max_speed_m_s."""
+        """Measure one sweep (map frame, at the LIO's pose ``vehicle_xyz``) against the reference
+        and filter; ``vehicle_velocity`` (3,) m/s map frame, when given, gates on max_speed_m_s."""
         if not self.active:
             raise RuntimeError("LidarLock.add_sweep before start")
+        pos = np.asarray(vehicle_xyz, np.float64).reshape(3)
         if self.ref is None:
             self.counts["building"] += 1
             return self._fix(stamp_ns, False, "building")
         self._predict(int(stamp_ns))
-        pos = np.asarray(vehicle_xyz, np.float64).reshape(3)
         if (float(np.hypot(*(pos[:2] - self.ref_xyz[:2]))) > self.s.max_distance_m
                 or pos[2] - self.ref_xyz[2] > self.s.max_climb_m):
             self.counts["out_of_reference"] += 1

@@ -541,7 +541,7 @@ class MappingService(Service):
                 if lock.active:
                     lock.stop()
                 self._lock_tried = False
-                lock.remember(int(res.stamp_ns), res.points_map, res.T_map_body[:3, 3])
+                lock.remember(int(res.stamp_ns), res.points_map, res.T_map_body[:3, 3], res.velocity_map_m_s)
                 return None
             if not lock.active:
                 if self._lock_tried:  # once per FINAL: none remembered (FINAL from the start)
@@ -549,17 +549,17 @@ class MappingService(Service):
                 self._lock_tried = True
                 if not lock.start(wait=False):  # built on its own thread: the sweeps go on
                     return None
-            fix = lock.add_sweep(int(res.stamp_ns), res.points_map, res.T_map_body[:3, 3], res.velocity_map_m_s)
+            return lock.add_sweep(int(res.stamp_ns), res.points_map, res.T_map_body[:3, 3], res.velocity_map_m_s)
         except Exception as e:  # a lock that fails is reported; the sweep goes on as without it
             self.stats.drop("lidar_lock_error", repr(e))
             lock.stop()
             return None
-        for k, v in lock.counts.items():
-            d = v - self._lock_counts.get(k, 0)
-            if d > 0:
-                self.stats.count(f"lidar_lock:{k}", d)
-            self._lock_counts[k] = v
-        return fix
+        finally:
+            for k, v in lock.counts.items():  # the core counts by name: health counters
+                d = v - self._lock_counts.get(k, 0)
+                if d > 0:
+                    self.stats.count(f"lidar_lock:{k}", d)
+                self._lock_counts[k] = v
 
     def _look(self, points_map: np.ndarray, vehicle_xyz: np.ndarray) -> None:
         """The close look at the site flight is descending onto (closelook.py), per sweep."""

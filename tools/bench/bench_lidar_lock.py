@@ -7,7 +7,10 @@ of the hover's last ``reference_s`` are remembered, the lock starts when the des
 every later sweep is measured. The truth of the offset is the LIO pose's error against the truth
 at the reference (mean over its sweeps) less the same at the sweep: what the lock should add.
 Reported per world: the walk since the reference (what FINAL flies off by without the lock),
-the lock's error, the share of sweeps measured, and the lock's time per sweep.
+the lock's error, the share of sweeps measured, and the lock's time per sweep. ``--manoeuvres
+final_transit`` flies 5 m over at up to 1.5 m/s before coming down; there the bench's own LIO
+runs 0.3-0.5 m off the truth while crossing, so its error column is mostly the LIO's, not the
+lock's (the lock does not measure while crossing).
 
     python -m tools.bench.bench_lidar_lock [--worlds default random:1 ...] [--cache DIR] [--json F]
 """
@@ -78,7 +81,7 @@ def run_flight(world: str, seed: int = 11, cache: str | None = None,
         err = res.T_map_body[:3, 3] - T[:3, 3]  # where the LIO (and the sweep) is off the truth
         t_s = t_end * 1e-9
         if t_s < DESCENT_START_S:
-            lock.remember(res.stamp_ns, res.points_map, res.T_map_body[:3, 3])
+            lock.remember(res.stamp_ns, res.points_map, res.T_map_body[:3, 3], res.velocity_map_m_s)
             if t_s >= DESCENT_START_S - lock.s.reference_s:
                 ref_err.append(err)
             continue
@@ -121,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--worlds", nargs="+", default=list(WORLDS))
     ap.add_argument("--seed", type=int, default=11)
-    ap.add_argument("--manoeuvres", nargs="+", default=["final", "final_transit"],
+    ap.add_argument("--manoeuvres", nargs="+", default=["final"],
                     help="final: straight down from 10 m; final_transit: 5 m over, then down")
     ap.add_argument("--cache", default=None, help="folder for rendered flights (npz)")
     ap.add_argument("--json", default=None)

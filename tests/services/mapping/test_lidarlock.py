@@ -142,6 +142,7 @@ def test_bad_input_is_dropped_and_counted():
     lock.remember(0, np.zeros((0, 3)), np.zeros(3))
     lock.remember(0, np.zeros((5, 2)), np.zeros(3))
     lock.remember(0, _scene(rng), np.array([np.nan, 0.0, 8.0]))
+    lock.remember(0, _scene(rng), np.array([0.0, 0.0, 8.0]), np.array([0.4, 0.0, 0.0]))  # crossing: smeared
     assert not lock.start()
     lock = _started(rng)
     f = lock.add_sweep(10**9, np.zeros((0, 3)), np.zeros(3))
@@ -189,3 +190,4 @@ def test_sweeps_from_far_off_high_above_or_moving_are_not_measured():
     assert not f.measured and f.why == "moving", f  # 0.36 m/s sideways: the sweep is smeared by the motion
     f = lock.add_sweep(t + 200_000_000, _scene(rng), np.array([0.0, 0.0, 8.0]), np.array([0.1, 0.1, -0.5]))
     assert f.measured, f  # descending is not moving sideways
+
