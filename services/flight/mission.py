@@ -229,7 +229,7 @@ class MissionConfig:
     # low down the lock only predicts); one over lidar_lock_max_correction_m is refused for the
     # rest of this FINAL. It comes before the ground lock when both are on. On rendered FINAL
     # descents it was 1-2 cm off the truth on average where the walk was 8.5 cm, 17 cm at the
-    # end (tools/bench/bench_lidar_lock.py); mapping does not measure sweeps from over 6 m off
+    # end (tools/bench/bench_lidar_lock.py); mapping does not measure sweeps from over 7 m off
     # or 2 m above where its reference was seen, nor while crossing sideways (see lidarlock.py).
     lidar_lock: bool = True
     lidar_lock_max_std_m: float = 0.05

@@ -72,8 +72,10 @@ class LidarLockConfig:
     # changes and the planes are matched to other parts of the same things. In the evaluation
     # (session 19, before this limit) a FINAL that climbed 20 m to transit 18 m drew a 0.3 m
     # lock out of a 6 cm walk; the two onto sites 7.6 and 10 m off landed 0.18 and 0.10 m from
-    # them, the four onto sites 5-6 m off 0.006-0.067 m
-    max_distance_m: float = 6.0
+    # them (0.02 and 0.05 m without the lock), the five onto sites 5-6.2 m off 0.006-0.067 m
+    # (0.06-0.19 m without; the largest gain, 0.19 -> 0.006 m, was 6.2 m off). Few landings
+    # either side: a limit read off the evaluation, not from a model of the view
+    max_distance_m: float = 7.0
     max_climb_m: float = 2.0
     # sweeps taken while the vehicle moves faster than this sideways are not measured: on
     # rendered FINALs that crossed 8 m at up to 1.5 m/s the lock was 7-20 cm off during the

@@ -180,8 +180,8 @@ def test_sweeps_from_far_off_high_above_or_moving_are_not_measured():
     rng = np.random.default_rng(7)
     lock = _started(rng)
     t = 10**9
-    for pos, why in (((0.0, 0.0, 8.0), ""), ((6.5, 0.0, 8.0), "out_of_reference"), ((0.0, 0.0, 10.5), "out_of_reference"),
-                     ((4.0, 4.0, 9.5), ""), ((0.0, 0.0, 1.0), "")):
+    for pos, why in (((0.0, 0.0, 8.0), ""), ((7.5, 0.0, 8.0), "out_of_reference"), ((0.0, 0.0, 10.5), "out_of_reference"),
+                     ((4.5, 4.5, 9.5), ""), ((0.0, 0.0, 1.0), "")):
         t += 100_000_000
         f = lock.add_sweep(t, _scene(rng), np.array(pos))
         assert f.why == why and f.measured == (why == ""), (pos, f)
