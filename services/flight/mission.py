@@ -230,7 +230,7 @@ class MissionConfig:
     # rest of this FINAL. It comes before the ground lock when both are on. On rendered FINAL
     # descents it was 1-2 cm off the truth on average where the walk was 8.5 cm, 17 cm at the
     # end (tools/bench/bench_lidar_lock.py); mapping does not measure sweeps from over 7 m off
-    # or 2 m above where its reference was seen, nor while crossing sideways (see lidarlock.py).
+    # or 2 m above where its reference was seen (see lidarlock.py).
     lidar_lock: bool = True
     lidar_lock_max_std_m: float = 0.05
     lidar_lock_max_correction_m: float = 0.3  # the site's margin: more is an error, not the walk

@@ -13,9 +13,8 @@ vehicle's pose to be in the site's frame again, filtered over sweeps as a random
 Where nothing upright is seen (flat open ground), x and y are not observable: the sweep is
 counted ``unobservable`` and the filter only predicts; the lock reports the offset it holds and
 its growing standard deviation. Sweeps seen from another view (over ``max_distance_m`` off or
-``max_climb_m`` above where the reference was seen) or smeared by a sideways crossing (over
-``max_speed_m_s``) are not measured either: there the planes match other parts of the same
-trees and the lock was 7-20 cm off. Offline on rendered FINAL descents (10 m -> 0.5 m) over
+``max_climb_m`` above where the reference was seen) are not measured either: there the planes
+match other parts of the same trees. Offline on rendered FINAL descents (10 m -> 0.5 m) over
 four cluttered worlds the error against the truth was 1.2-2.0 cm on average where the walk
 since the reference was 8.5 cm (``tools/bench/bench_lidar_lock.py``, BENCHMARKS.md).
 """
@@ -39,12 +38,12 @@ log = logging.getLogger(__name__)
 class LidarLockConfig:
     """Plain settings (the service's ``[lidar_lock]`` table fills them)."""
 
-    # the sweeps of this long before the lock starts make the reference: the site was mapped
-    # and chosen over MAP's hover and the end of APPROACH (the evaluation takes the site's true
-    # place from the LIO's error over the same 10 s). Over 3 s the evaluation's landings were
-    # 1 cm further off that place (session 19; the walk moves the frame 2-6 cm in those 10 s)
-    reference_s: float = 10.0
-    reference_points_per_sweep: int = 20_000  # a random subset of each (24 MB for 10 s at 10 Hz)
+    # the sweeps of this long before the lock starts make the reference (MAP's hover). 10 s,
+    # the end of APPROACH and MAP's descent from search altitude in it, landed worse in the
+    # evaluation than 3 s (session 19: no gain over flying without the lock in 17 trials, where
+    # 3 s took 0.120 m to 0.076 m in 13): the view from 10-16 m is another view
+    reference_s: float = 3.0
+    reference_points_per_sweep: int = 20_000  # a random subset of each (7 MB for 3 s at 10 Hz)
     voxel_m: float = 1.0
     plane_max_thickness_m: float = 0.05
     plane_min_spread_m: float = 0.1
@@ -77,9 +76,11 @@ class LidarLockConfig:
     # either side: a limit read off the evaluation, not from a model of the view
     max_distance_m: float = 7.0
     max_climb_m: float = 2.0
-    # sweeps taken while the vehicle moves faster than this sideways are not measured: on
-    # rendered FINALs that crossed 8 m at up to 1.5 m/s the lock was 7-20 cm off during the
-    # crossing, 1-2 cm on straight descents (tools/bench/bench_lidar_lock.py)
+    # sweeps taken while the vehicle moves faster than this sideways do not go into the
+    # reference (smeared by the motion). They are measured: on rendered FINALs that crossed
+    # 5-8 m at up to 1.5 m/s the lock was 7-20 cm off while crossing (tools/bench/
+    # bench_lidar_lock.py), but the descent after it pulls the filter back, and the evaluation
+    # landed nearer measuring them (3 s reference, 13 trials) than not (10 s, 17 trials)
     max_speed_m_s: float = 0.3
 
 
@@ -205,7 +206,8 @@ class LidarLock:
     def add_sweep(self, stamp_ns: int, points_map: np.ndarray, vehicle_xyz: np.ndarray,
                   vehicle_velocity: np.ndarray | None = None) -> LockFix:
         """Measure one sweep (map frame, at the LIO's pose ``vehicle_xyz``) against the reference
-        and filter; ``vehicle_velocity`` (3,) m/s map frame, when given, gates on max_speed_m_s."""
+        and filter; ``vehicle_velocity`` (3,) m/s map frame, when given, counts the sweeps taken
+        faster than max_speed_m_s ("moving")."""
         if not self.active:
             raise RuntimeError("LidarLock.add_sweep before start")
         pos = np.asarray(vehicle_xyz, np.float64).reshape(3)
@@ -218,8 +220,7 @@ class LidarLock:
             self.counts["out_of_reference"] += 1
             return self._fix(stamp_ns, False, "out_of_reference")
         if vehicle_velocity is not None and float(np.hypot(*np.asarray(vehicle_velocity, float)[:2])) > self.s.max_speed_m_s:
-            self.counts["moving"] += 1
-            return self._fix(stamp_ns, False, "moving")
+            self.counts["moving"] += 1  # measured all the same (see max_speed_m_s)
         z = self._measure(np.asarray(points_map, np.float64), pos)
         if isinstance(z, str):
             self.counts[z] += 1
@@ -305,6 +306,9 @@ class LidarLock:
         if not np.all(np.isfinite(x)) or float(np.hypot(x[0], x[1])) > s.max_offset_m:
             return "offset_too_large"
         k = 4 if use_yaw else 3
-        C = np.linalg.inv(H[:k, :k])[:2, :2] * s.error_inflation ** 2
+        try:
+            C = np.linalg.inv(H[:k, :k])[:2, :2] * s.error_inflation ** 2
+        except np.linalg.LinAlgError:
+            return "singular"
         C = 0.5 * (C + C.T) + np.eye(2) * s.min_std_m ** 2
         return x[:2].copy(), C, info, n_up, float(x[3])

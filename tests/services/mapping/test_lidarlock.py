@@ -174,9 +174,9 @@ def test_the_reference_builds_on_its_own_thread_and_a_stop_drops_it():
     assert not lock.active and not lock.ready and lock.ref is None, "a build that ends after a stop is dropped"
 
 
-def test_sweeps_from_far_off_high_above_or_moving_are_not_measured():
-    """A FINAL that climbs to transit, or reaches a far site: the view is another one; and a
-    sweep taken while crossing sideways."""
+def test_sweeps_from_far_off_or_high_above_are_not_measured_and_crossings_counted():
+    """A FINAL that climbs to transit, or reaches a far site: the view is another one; a sweep
+    taken while crossing sideways is measured and counted."""
     rng = np.random.default_rng(7)
     lock = _started(rng)
     t = 10**9
@@ -187,7 +187,7 @@ def test_sweeps_from_far_off_high_above_or_moving_are_not_measured():
         assert f.why == why and f.measured == (why == ""), (pos, f)
     assert lock.counts["out_of_reference"] == 2
     f = lock.add_sweep(t + 100_000_000, _scene(rng), np.array([0.0, 0.0, 8.0]), np.array([0.3, 0.2, -0.5]))
-    assert not f.measured and f.why == "moving", f  # 0.36 m/s sideways: the sweep is smeared by the motion
+    assert f.measured and lock.counts["moving"] == 1, f  # 0.36 m/s sideways: measured, counted
     f = lock.add_sweep(t + 200_000_000, _scene(rng), np.array([0.0, 0.0, 8.0]), np.array([0.1, 0.1, -0.5]))
-    assert f.measured, f  # descending is not moving sideways
+    assert f.measured and lock.counts["moving"] == 1, f  # descending is not moving sideways
 
