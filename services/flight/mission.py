@@ -229,9 +229,13 @@ class MissionConfig:
     # low down the lock only predicts); one over lidar_lock_max_correction_m is refused for the
     # rest of this FINAL. It comes before the ground lock when both are on. On rendered FINAL
     # descents it was 1-2 cm off the truth on average where the walk was 8.5 cm, 17 cm at the
-    # end (tools/bench/bench_lidar_lock.py); mapping does not measure sweeps from over 7 m off
-    # or 2 m above where its reference was seen (see lidarlock.py).
-    lidar_lock: bool = True
+    # end (tools/bench/bench_lidar_lock.py). Off by default: in the closed loop (session 19,
+    # five partial evaluations) one setting took the mean touchdown from 0.120 to 0.076 m over
+    # 13 trials, the others did no better than flying without it, and it held corrections that
+    # were wrong: measured while crossing to a site (the LIO's own error then, gone after) and
+    # kept once the vehicle was past where they can be measured, or measured low down where the
+    # view is another one (BENCHMARKS.md). CI flies it (tests/tools/test_closed_loop.py).
+    lidar_lock: bool = False
     lidar_lock_max_std_m: float = 0.05
     lidar_lock_max_correction_m: float = 0.3  # the site's margin: more is an error, not the walk
     site_match_radius_m: float = 1.0

@@ -7,8 +7,8 @@ ground the simulator's truth calls safe, close to the site the mission chose.
 About one to two minutes on the 2-core CI machine. The touchdown goal of the 30-trial
 evaluation (0.05 m) is in BENCHMARKS.md; this test holds the physical envelope of a landing
 that did not go wrong: on safe ground, within the site margin (0.2 m) and the simulated GNSS
-walk of the chosen site, with the LiDAR lock (on by default) and the ground lock (off by
-default, on here) used, gently.
+walk of the chosen site, with the LiDAR lock and the ground lock (both off by default, on
+here so that they are flown with the real processes) used, gently.
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ CI_MISSION = {"takeoff_alt_m": 4.0, "search_alt_m": 15.0, "map_alt_m": 8.0, "map
 @pytest.mark.timeout(420)
 def test_short_closed_loop_lands_on_safe_ground(tmp_path):
     res = run_trial(tmp_path / "trial", TrialOptions(scenario="ci_pad", timeout_s=300,
-                                                      mission={**CI_MISSION, "ground_lock_max_height_m": 10.0},
+                                                      mission={**CI_MISSION, "ground_lock_max_height_m": 10.0,
+                                                               "lidar_lock": True},
                                                       print_phases=False))
     phases = [p for _, p, _ in res.phases]
     detail = f"{res.summary()}; phases {res.phases}; drops {res.drops}; logs in {res.out_dir}"

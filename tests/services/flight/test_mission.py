@@ -1973,10 +1973,11 @@ def test_the_lidar_lock_takes_the_walk_out_of_the_touchdown(on):
     else:
         assert off > 0.6 * walked, f"{off:.3f} m off without the lock: the walk should show"
         assert not r.mission.lidar_lock_counts
+        assert not M.MissionConfig().lidar_lock, "off by default (BENCHMARKS.md, session 19)"
 
 
 def test_an_unsure_lidar_lock_is_held_not_taken_and_a_large_one_refused():
-    r = LidarWalk(M.MissionConfig(**FAST), walk_m_s=0.0)
+    r = LidarWalk(M.MissionConfig(**FAST, lidar_lock=True), walk_m_s=0.0)
     r.to_phase(M.FINAL)
     r.lock_error = np.array([0.0, 0.04])
     r.run_until(lambda r: r.mission.lidar_lock_counts.get("used", 0) >= 5, max_s=200, what="lock in use")
@@ -2014,7 +2015,7 @@ def test_a_lidar_lock_that_follows_the_lio_frame_moving_is_not_refused():
             return dataclasses.replace(o, position_map=o.position_map + [s, 0.0, 0.0],
                                        lock_offset=o.lock_offset - [s, 0.0])
 
-    r = Shifted(M.MissionConfig(**FAST), walk_m_s=0.0, odom_offset=(3.0, -2.0, 0.0))
+    r = Shifted(M.MissionConfig(**FAST, lidar_lock=True), walk_m_s=0.0, odom_offset=(3.0, -2.0, 0.0))
     off = _land(r)
     assert not r.mission.lidar_lock_counts.get("correction_too_large"), r.mission.lidar_lock_counts
     assert r.mission.lidar_lock_counts.get("used", 0) > 50 and off < 0.03, (off, r.mission.lidar_lock_counts)
