@@ -316,7 +316,9 @@ class Odometry(Message):
     n_features: int
     # The LiDAR lock (services/mapping/lidarlock.py), in FINAL: what to add to this pose's x/y to
     # be in the frame of the sweeps the site was chosen in (the autopilot's walk since then, as
-    # the LiDAR sees it against them), and its standard deviation; None when there is none
+    # the LiDAR sees it against them), and its standard deviation, filtered over the sweeps;
+    # None when this sweep did not measure it (a value held between measurements would carry
+    # the LIO's own error of then onto a pose that no longer has it)
     lock_offset_m: Annotated[np.ndarray, Arr(F8, (2,))] | None = None
     lock_std_m: float | None = None
 

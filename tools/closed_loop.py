@@ -122,6 +122,11 @@ class TrialResult:
     dist_to_chosen_less_gnss_drift_m: float | None
     dist_to_area_centre_m: float | None
     area_centre_world: list[float] | None
+    # FINAL's last lock correction (the LiDAR lock's, else the ground lock's; map x/y), and the
+    # distance to the chosen site the touchdown would have had without it: the touchdown moved
+    # back by it, the same control error assumed (a counterfactual, paired in the same landing)
+    lock_correction_m: list[float] | None
+    dist_to_chosen_without_lock_m: float | None
     # the person sent into the site (intruder_at_height_m): when (s since start), along which
     # path (world), when it came within `INTRUSION_RADIUS_M` of the site, and the first abort
     # after it was sent (s, reason); None without an intruder
@@ -485,6 +490,18 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
             drift = (b0 - b1)[:2]  # (estimate - truth) at touchdown less the same at selection
             less_drift = float(np.hypot(*(td_xy[:2] + drift - chosen_w[:2])))
     centre = _area_centre(safemap, float(td_xy[0]), float(td_xy[1])) if td is not None else None
+    corr = None
+    for _, s in w.states:  # the last correction of the last FINAL
+        if s.phase == "FINAL":
+            corr = None if s.stamp_ns == final_start_ns else corr
+            if getattr(s, "lock_correction_m", None) is not None:
+                corr = np.asarray(s.lock_correction_m, float)[:2]
+    without = None
+    if corr is not None and td is not None and chosen_w is not None:
+        # flown on (estimate + correction) -> the site: the vehicle sat `corr` short of where it
+        # would have without it (map axes; the world's are turned by the start yaw)
+        moved = np.array([c * corr[0] - sn * corr[1], sn * corr[0] + c * corr[1]])
+        without = float(np.hypot(*(td_xy[:2] + moved - chosen_w[:2])))
     drops = {k: dict(h.drops) for k, h in health.items()}
     if intrusion is not None:
         after = [(t, r) for t, p, r in phases if p == "ABORTED" and t >= intrusion["sent_s"]]
@@ -507,6 +524,7 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
         gnss_drift_m=None if drift is None else drift.round(3).tolist(), dist_to_chosen_less_gnss_drift_m=less_drift,
         dist_to_area_centre_m=None if centre is None else float(np.hypot(td_xy[0] - centre[0], td_xy[1] - centre[1])),
         area_centre_world=None if centre is None else [round(centre[0], 3), round(centre[1], 3)], intrusion=intrusion,
+        lock_correction_m=None if corr is None else corr.round(4).tolist(), dist_to_chosen_without_lock_m=without,
         any_safe_site_exists=bool(safemap.safe.any()), aborts=aborts, duration_s=round(duration, 1), drops=drops,
         rates_hz={k: {t: round(v, 2) for t, v in h.rates_hz.items()} for k, h in health.items()}, out_dir=str(out),
         ground_lock={k: {c: n for c, n in h.counters.items() if c.startswith(("ground_lock", "lidar_lock"))}

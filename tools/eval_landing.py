@@ -1,6 +1,7 @@
 """Closed-loop landing evaluation over randomized and adversarial scenarios (the paper's Table 2).
 
     python -m tools.eval_landing --trials 30 [--out out/eval_landing] [--json results.json]
+        [--mission '{"lidar_lock": true}']
 
 Trials cycle through a suite: randomized worlds by seed, the adversarial scenarios (pad beside
 trees, flat water beside paved ground, sloped paved ramp, rough paved, no safe site at all, a
@@ -81,6 +82,13 @@ def report(results: list[dict]) -> str:
                      + (f" ({np.mean([r['ground_lock']['flight']['lidar_lock_used'] for r in lidar]):.0f} sweeps each "
                         "on average); it takes the walk out where it holds, so the next line's walk taken out "
                         "over-corrects there" if lidar else ""))
+        pair = [(r["dist_to_chosen_m"], r["dist_to_chosen_without_lock_m"]) for r in lidar
+                if r.get("dist_to_chosen_without_lock_m") is not None and r["dist_to_chosen_m"] is not None]
+        if pair:
+            a = np.array(pair)
+            lines.append(f"  in those {len(a)}: touchdown to chosen site mean {a[:, 0].mean():.3f} m with the lock, "
+                         f"{a[:, 1].mean():.3f} m without it (the touchdown moved back by its last correction); "
+                         f"nearer with it in {int((a[:, 0] < a[:, 1]).sum())}")
         why: dict[str, int] = {}
         for r in landed:  # mapping's side: what became of the FINAL sweeps
             for k, n in (r.get("ground_lock") or {}).get("mapping", {}).items():
@@ -126,11 +134,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="out/eval_landing")
     p.add_argument("--json")
     p.add_argument("--timeout", type=float, default=420.0)
+    p.add_argument("--mission", type=json.loads, default={},
+                   help="overrides of the flight mission's settings in every trial, as JSON")
     args = p.parse_args(argv)
+    if not isinstance(args.mission, dict):
+        p.error("--mission: a JSON object of mission settings")
     setup_logging("INFO", "eval")
     results = []
     for i, opts in enumerate(suite(args.trials)):
         opts.timeout_s = args.timeout
+        opts.mission = {**args.mission, **opts.mission}
         res = run_trial(Path(args.out) / f"trial_{i:02d}", opts)
         log.info("trial %d/%d: %s", i + 1, args.trials, res.summary())
         results.append(asdict(res))

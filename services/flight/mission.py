@@ -238,6 +238,9 @@ class MissionConfig:
     lidar_lock: bool = False
     lidar_lock_max_std_m: float = 0.05
     lidar_lock_max_correction_m: float = 0.3  # the site's margin: more is an error, not the walk
+    # the correction is smoothed over this long (s; 0: not): the offset against the autopilot's
+    # estimate carries its white noise (the simulator's GNSS 2 cm at 10 Hz)
+    lidar_lock_smooth_s: float = 0.5
     site_match_radius_m: float = 1.0
     # no abort on a falling score: the score (eq. 5) is a product of three floored reciprocals
     # and on safe ground moves 2-3x as the map refines (closed loop: 3.8e5 -> 1.8e5 on a pad);
@@ -867,7 +870,10 @@ class Mission:
         self._lock_t0 = 0.0
         self._lock_jumps = 0
         self._lock_refused = False
-        self._lidar_corr: np.ndarray | None = None  # the LiDAR lock's offset taken in this FINAL
+        # the LiDAR lock's correction taken in this FINAL: what it moves FINAL's position by, in
+        # the autopilot's frame (see _on_lidar_lock), smoothed; and when it was last taken
+        self._lidar_corr: np.ndarray | None = None
+        self._lidar_t = 0.0
         self._lidar_refused = False
         self.lidar_lock_counts: dict[str, int] = {}
         self.lock_counts: dict[str, int] = {}
@@ -1016,9 +1022,9 @@ class Mission:
             p = self._pos() + off
         else:
             p = self._pos() + self._final_offset
-        if self.phase == FINAL and self._lidar_corr is not None and off is not None:
-            p = p.copy()  # the LIO's frame, where the lock measured, moved by it
-            p[:2] = self._pos()[:2] + off[:2] + self._lidar_corr
+        if self.phase == FINAL and self._lidar_corr is not None:
+            p = p.copy()  # the autopilot's estimate in the site's frame, the lock's walk taken out
+            p[:2] = p[:2] + self._lidar_corr
         elif self.phase == FINAL and self._lock_corr.any():
             p = p + np.array([self._lock_corr[0], self._lock_corr[1], 0.0])
         return p
@@ -1221,9 +1227,17 @@ class Mission:
         if std_m > c.lidar_lock_max_std_m:
             self._lidar_count("unsure")
             return
-        # what FINAL's position moves by against flying on the offset held since FINAL began
+        # The lock puts this sweep's LIO pose into the site's frame, so the LIO's own error of
+        # the moment (its frame moves centimetres to decimetres against the autopilot's while
+        # crossing, and back) is in it. What FINAL's position moves by against flying on the
+        # autopilot's estimate with its offset (held since FINAL began, or live with
+        # final_position "lio") is that error's share taken out: the walk alone, which changes
+        # slowly, so it is what is held between measurements (none while crossing, far off or
+        # over open ground) and smoothed against the estimate's white noise.
         live, held = self._lio_offset(), self._final_offset
         n = float(np.linalg.norm(off + (live[:2] - held[:2] if live is not None and held is not None else 0.0)))
+        base = live if c.final_position == "lio" or held is None else held
+        corr = off + (live[:2] - base[:2]) if live is not None and base is not None else off.copy()
         if n > c.lidar_lock_max_correction_m:
             self._lidar_count("correction_too_large")
             self._notice("warning", f"LiDAR lock would move FINAL's position {n:.2f} m: dropped, "
@@ -1231,7 +1245,10 @@ class Mission:
             self._lidar_corr, self._lidar_refused = None, True
             return
         self._lidar_count("used")
-        self._lidar_corr = off.copy()
+        if self._lidar_corr is not None and c.lidar_lock_smooth_s > 0:
+            a = 1.0 - math.exp(-max(0.0, self.now_s - self._lidar_t) / c.lidar_lock_smooth_s)
+            corr = self._lidar_corr + a * (corr - self._lidar_corr)
+        self._lidar_corr, self._lidar_t = corr, self.now_s
 
     def _lidar_count(self, what: str) -> None:
         self.lidar_lock_counts[what] = self.lidar_lock_counts.get(what, 0) + 1

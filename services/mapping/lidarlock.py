@@ -15,8 +15,9 @@ counted ``unobservable`` and the filter only predicts; the lock reports the offs
 its growing standard deviation. Sweeps seen from another view (over ``max_distance_m`` off or
 ``max_climb_m`` above where the reference was seen) are not measured either: there the planes
 match other parts of the same trees. Offline on rendered FINAL descents (10 m -> 0.5 m) over
-four cluttered worlds the error against the truth was 1.2-2.0 cm on average where the walk
-since the reference was 8.5 cm (``tools/bench/bench_lidar_lock.py``, BENCHMARKS.md).
+four cluttered worlds the error against the truth was 1.1-1.3 cm on average where the walk
+since the reference was 6.7 cm, 15 cm at the end (``tools/bench/bench_lidar_lock.py``,
+BENCHMARKS.md). Sweeps taken while the vehicle crosses sideways are not measured either.
 """
 
 from __future__ import annotations
@@ -76,11 +77,11 @@ class LidarLockConfig:
     # either side: a limit read off the evaluation, not from a model of the view
     max_distance_m: float = 7.0
     max_climb_m: float = 2.0
-    # sweeps taken while the vehicle moves faster than this sideways do not go into the
-    # reference (smeared by the motion). They are measured: on rendered FINALs that crossed
-    # 5-8 m at up to 1.5 m/s the lock was 7-20 cm off while crossing (tools/bench/
-    # bench_lidar_lock.py), but the descent after it pulls the filter back, and the evaluation
-    # landed nearer measuring them (3 s reference, 13 trials) than not (10 s, 17 trials)
+    # sweeps taken while the vehicle moves faster than this sideways neither go into the
+    # reference (smeared by the motion) nor are measured ("moving"): on rendered FINALs that
+    # crossed 5-8 m at up to 1.5 m/s the lock was 7-20 cm off while crossing (tools/bench/
+    # bench_lidar_lock.py), and in the evaluation (session 19) a FINAL that crossed 9.4 m held
+    # the 16 cm the LIO was off while crossing down to the ground (0.19 m against 0.05 m without)
     max_speed_m_s: float = 0.3
 
 
@@ -220,7 +221,8 @@ class LidarLock:
             self.counts["out_of_reference"] += 1
             return self._fix(stamp_ns, False, "out_of_reference")
         if vehicle_velocity is not None and float(np.hypot(*np.asarray(vehicle_velocity, float)[:2])) > self.s.max_speed_m_s:
-            self.counts["moving"] += 1  # measured all the same (see max_speed_m_s)
+            self.counts["moving"] += 1  # not measured (see max_speed_m_s)
+            return self._fix(stamp_ns, False, "moving")
         z = self._measure(np.asarray(points_map, np.float64), pos)
         if isinstance(z, str):
             self.counts[z] += 1

@@ -502,8 +502,9 @@ class MappingService(Service):
                            degenerate=bool(res.degenerate and not res.prior_used),
                            degenerate_axes=[_LIO_AXIS_NAMES.get(a, a) for a in res.degenerate_axes],
                            n_features=int(res.n_features),
-                           lock_offset_m=None if fix is None or fix.offset_m is None else fix.offset_m,
-                           lock_std_m=None if fix is None or fix.offset_m is None else float(fix.std_m))
+                           # only a sweep that measured it (see Odometry.lock_offset_m)
+                           lock_offset_m=None if fix is None or not fix.measured else fix.offset_m,
+                           lock_std_m=None if fix is None or not fix.measured else float(fix.std_m))
         self.pub_odo.put(odo)
         self._last_odo = odo
         if res.map_rebuilt:

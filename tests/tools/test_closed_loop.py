@@ -47,9 +47,15 @@ def test_short_closed_loop_lands_on_safe_ground(tmp_path):
     used = res.ground_lock.get("flight", {}).get("ground_lock_used", 0)
     assert used >= 10, f"the ground lock was used on {used} frames ({res.ground_lock}): {detail}"
     # the LiDAR lock (mapping's registration of FINAL's sweeps against those before it; the tree
-    # and the car 15-20 m off hold x and y) comes before the ground lock where it is sure
+    # and the car 15-20 m off hold x and y) comes before the ground lock where it is sure. The
+    # site lies 4-8 m from where MAP ended (run to run); from over 7 m off (max_distance_m) the
+    # sweeps are not measured, and then none may be used
     used = res.ground_lock.get("flight", {}).get("lidar_lock_used", 0)
-    assert used >= 5, f"the LiDAR lock was used on {used} sweeps ({res.ground_lock}): {detail}"
+    ll = {k.split(":", 1)[1]: n for k, n in res.ground_lock.get("mapping", {}).items() if k.startswith("lidar_lock:")}
+    assert ll.get("started") == 1, f"the LiDAR lock did not start once in FINAL ({res.ground_lock}): {detail}"
+    far = ll.get("out_of_reference", 0) > ll.get("measured", 0)
+    assert far or used >= 5, f"the LiDAR lock was used on {used} sweeps ({res.ground_lock}): {detail}"
+    assert used <= ll.get("measured", 0), f"flight used sweeps mapping did not measure ({res.ground_lock})"
     walk = float(np.hypot(*res.gnss_drift_m))
     assert res.dist_to_chosen_m <= 0.2 + walk, f"{res.dist_to_chosen_m:.3f} m from the chosen site (the GNSS " \
                                                f"walked {walk:.3f} m): {detail}"

@@ -85,6 +85,11 @@ def test_report_computes_table2_figures():
     text = report(rs)
     assert "LiDAR lock used in 1 of 2 landings (40 sweeps each on average)" in text, text
     assert "LiDAR lock sweeps (mapping, all landings): unobservable 97, measured 50, started 1" in text, text
+    assert "in those" not in text, "no counterfactual without a correction on record"
+    rs[0]["dist_to_chosen_without_lock_m"] = 0.11  # with it 0.01 m
+    text = report(rs)
+    assert "in those 1: touchdown to chosen site mean 0.010 m with the lock, 0.110 m without it" in text, text
+    assert "nearer with it in 1" in text, text
     # a person sent into the site: aborted, and how long after they entered its clear radius
     intr = dict(base, outcome="landed", touchdown_safe=True, dist_to_chosen_m=0.02, scenario="default",
                 intrusion={"sent_s": 50.0, "enters_site_s": 51.5, "abort_s": 52.0, "abort_after_entry_s": 0.5,

@@ -2002,6 +2002,59 @@ def test_an_unsure_lidar_lock_is_held_not_taken_and_a_large_one_refused():
     assert r.phase in (M.FINAL, M.LANDED, M.DISARMED)
 
 
+def test_a_lidar_lock_no_longer_measured_is_held_against_the_autopilot_not_the_lio_frame():
+    # the lock is measured for FINAL's first 3 s (the walk, 6 cm, is taken out), then not any more
+    # (the vehicle crossed to a site out of the reference's view) while the walk stops and the
+    # LIO frame moves 0.3 m off the autopilot's (its own error while crossing): the correction
+    # held is the walk against the autopilot's estimate, so the LIO's move does not land with it
+    class Unmeasured(LidarWalk):
+        T = 3.0
+
+        def walk(self):
+            w = super().walk()
+            return np.minimum(w, self.walk_m_s * self.T)
+
+        def odometry(self):
+            o = super().odometry()
+            if self.t_walk is None or self.t - self.t_walk < self.T:
+                return o
+            return dataclasses.replace(o, position_map=o.position_map + [0.0, 0.3, 0.0], lock_offset=None, lock_std_m=None)
+
+    r = Unmeasured(M.MissionConfig(**FAST, lidar_lock=True), odom_offset=(3.0, -2.0, 0.0))
+    off = _land(r)
+    walked = float(np.linalg.norm(r.walk()))
+    assert walked == pytest.approx(0.06, abs=1e-9)
+    assert off < 0.02, f"touched down {off:.3f} m off: the held correction should take the {walked:.2f} m walk out"
+    assert r.mission.lidar_lock_counts.get("used", 0) >= 20 and not r.mission.lidar_lock_counts.get("correction_too_large")
+
+
+@pytest.mark.parametrize("smooth_s", [0.5, 0.0])
+def test_the_lidar_lock_correction_is_smoothed_against_the_estimates_white_noise(smooth_s):
+    # the autopilot's estimate jumps 2 cm at random each tick (GNSS white noise) and the LIO,
+    # smooth, does not: the lock against the LIO frame carries that noise into the correction
+    # (against the estimate); smoothed over 0.5 s it moves by a few millimetres only (the offset
+    # held at FINAL's start has a sample of that noise in it too: the correction cancels it)
+    class Noisy(LidarWalk):
+        def telemetry(self):
+            tel = super().telemetry()
+            self.white = self.rng.normal(0.0, 0.02, 3) * [1, 1, 0]
+            return dataclasses.replace(tel, position_map=tel.position_map + self.white)
+
+    r = Noisy(M.MissionConfig(**FAST, lidar_lock=True, lidar_lock_smooth_s=smooth_s), walk_m_s=0.0)
+    r.rng, r.white = np.random.default_rng(5), np.zeros(3)
+    r.to_phase(M.FINAL)
+    r.run_until(lambda r: r.mission.lidar_lock_counts.get("used", 0) >= 5, max_s=200, what="lock in use")
+    corr = []
+    for _ in range(40):
+        r.tick()
+        corr.append(r.mission._lidar_corr.copy())
+    jitter = float(np.sqrt(np.sum(np.var(corr, axis=0))))
+    if smooth_s:
+        assert jitter < 0.01, jitter
+    else:
+        assert jitter > 0.02, jitter
+
+
 def test_a_lidar_lock_that_follows_the_lio_frame_moving_is_not_refused():
     # the LIO frame moves 0.35 m off the autopilot's in FINAL (its x and y held loosely) and the
     # lock, measured on the LIO's sweeps, says so: what FINAL's position moves by is the walk

@@ -176,7 +176,7 @@ def test_the_reference_builds_on_its_own_thread_and_a_stop_drops_it():
 
 def test_sweeps_from_far_off_or_high_above_are_not_measured_and_crossings_counted():
     """A FINAL that climbs to transit, or reaches a far site: the view is another one; a sweep
-    taken while crossing sideways is measured and counted."""
+    taken while crossing sideways is not measured either (the filter only predicts)."""
     rng = np.random.default_rng(7)
     lock = _started(rng)
     t = 10**9
@@ -185,9 +185,11 @@ def test_sweeps_from_far_off_or_high_above_are_not_measured_and_crossings_counte
         t += 100_000_000
         f = lock.add_sweep(t, _scene(rng), np.array(pos))
         assert f.why == why and f.measured == (why == ""), (pos, f)
+        before = f
     assert lock.counts["out_of_reference"] == 2
     f = lock.add_sweep(t + 100_000_000, _scene(rng), np.array([0.0, 0.0, 8.0]), np.array([0.3, 0.2, -0.5]))
-    assert f.measured and lock.counts["moving"] == 1, f  # 0.36 m/s sideways: measured, counted
+    assert not f.measured and f.why == "moving" and lock.counts["moving"] == 1, f  # 0.36 m/s sideways
+    assert f.std_m > before.std_m, "the walk grows while it is not measured"
     f = lock.add_sweep(t + 200_000_000, _scene(rng), np.array([0.0, 0.0, 8.0]), np.array([0.1, 0.1, -0.5]))
     assert f.measured and lock.counts["moving"] == 1, f  # descending is not moving sideways
 
