@@ -321,6 +321,9 @@ class Odometry(Message):
     # the LIO's own error of then onto a pose that no longer has it)
     lock_offset_m: Annotated[np.ndarray, Arr(F8, (2,))] | None = None
     lock_std_m: float | None = None
+    # which reference the offset is against: 0 the sweeps the site was chosen in; each later one
+    # (the vehicle slow out of the first's reach) a new chain whose offsets start from zero there
+    lock_chain: int | None = None
 
     def validate(self) -> None:
         n = float(np.linalg.norm(self.quat_xyzw))
@@ -328,6 +331,8 @@ class Odometry(Message):
             raise SchemaError(f"odometry.quat_xyzw: norm {n:.4f} is not 1")
         if self.lock_offset_m is not None and not (self.lock_std_m is not None and self.lock_std_m > 0):
             raise SchemaError("odometry: lock_offset_m needs a positive lock_std_m")
+        if self.lock_chain is not None and self.lock_chain < 0:
+            raise SchemaError(f"odometry: lock_chain {self.lock_chain} is negative")
 
 
 @message("map_snapshot")

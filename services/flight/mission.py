@@ -241,6 +241,7 @@ class MissionConfig:
     # the correction is smoothed over this long (s; 0: not): the offset against the autopilot's
     # estimate carries its white noise (the simulator's GNSS 2 cm at 10 Hz)
     lidar_lock_smooth_s: float = 0.5
+    lidar_lock_settle_sweeps: int = 8  # each chain taken from the mean of its first this many
     site_match_radius_m: float = 1.0
     # no abort on a falling score: the score (eq. 5) is a product of three floored reciprocals
     # and on safe ground moves 2-3x as the map refines (closed loop: 3.8e5 -> 1.8e5 on a pad);
@@ -452,6 +453,7 @@ class Odometry:
     captured_s: float | None = None  # when the sweep was taken (mission clock); None: now_s
     lock_offset: np.ndarray | None = None  # (2,) m: the LiDAR lock's walk correction (FINAL)
     lock_std_m: float | None = None
+    lock_chain: int = 0  # the lock's reference: 0 the site's, later ones start from zero
 
 
 @dataclass(frozen=True)
@@ -874,6 +876,9 @@ class Mission:
         # the autopilot's frame (see _on_lidar_lock), smoothed; and when it was last taken
         self._lidar_corr: np.ndarray | None = None
         self._lidar_t = 0.0
+        self._lidar_chain: int | None = None  # the chain of the offsets taken (see _on_lidar_lock)
+        self._lidar_carry = self._lidar_zero = self._lidar_settle_sum = np.zeros(2)
+        self._lidar_settle_n = 0
         self._lidar_refused = False
         self.lidar_lock_counts: dict[str, int] = {}
         self.lock_counts: dict[str, int] = {}
@@ -1218,9 +1223,9 @@ class Mission:
                 raise MissionInputError(f"odometry.lock_std_m: {ev.lock_std_m}")
         self._odom = dataclasses.replace(ev, position_map=pos)
         if off is not None:
-            self._on_lidar_lock(off, float(ev.lock_std_m))
+            self._on_lidar_lock(off, float(ev.lock_std_m), int(ev.lock_chain))
 
-    def _on_lidar_lock(self, off: np.ndarray, std_m: float) -> None:
+    def _on_lidar_lock(self, off: np.ndarray, std_m: float, chain: int = 0) -> None:
         c = self.cfg
         if not c.lidar_lock or self.phase != FINAL or self._site is None or self._lidar_refused:
             return
@@ -1234,10 +1239,30 @@ class Mission:
         # final_position "lio") is that error's share taken out: the walk alone, which changes
         # slowly, so it is what is held between measurements (none while crossing, far off or
         # over open ground) and smoothed against the estimate's white noise.
+        # Each chain (the first reference, then each one mapping anchors out of its reach) is
+        # taken only after lidar_lock_settle_sweeps of it, from their mean: one sweep's offset
+        # carries a sample of the estimate's white noise (a closed-loop FINAL held one such for
+        # its whole crossing). A later chain measures from a zero of its own, that mean, onto
+        # which the correction held is carried (the walk in between is not seen).
         live, held = self._lio_offset(), self._final_offset
-        n = float(np.linalg.norm(off + (live[:2] - held[:2] if live is not None and held is not None else 0.0)))
         base = live if c.final_position == "lio" or held is None else held
-        corr = off + (live[:2] - base[:2]) if live is not None and base is not None else off.copy()
+        raw = off + (live[:2] - base[:2]) if live is not None and base is not None else off.copy()
+        settled = chain == self._lidar_chain and self._lidar_settle_n >= c.lidar_lock_settle_sweeps
+        if chain != self._lidar_chain:
+            self._lidar_chain, self._lidar_settle_sum, self._lidar_settle_n = chain, np.zeros(2), 0
+            self._lidar_carry = self._lidar_corr.copy() if self._lidar_corr is not None else np.zeros(2)
+        if not settled:
+            self._lidar_settle_sum, self._lidar_settle_n = self._lidar_settle_sum + raw, self._lidar_settle_n + 1
+            if self._lidar_settle_n < c.lidar_lock_settle_sweeps:
+                self._lidar_count("settling")
+                return
+            mean = self._lidar_settle_sum / self._lidar_settle_n
+            self._lidar_zero = np.zeros(2) if chain == 0 else mean
+            raw = mean  # the chain's first value: its mean, not the last sweep's
+            self._lidar_corr = None  # not smoothed from the value carried
+        corr = self._lidar_carry + raw - self._lidar_zero
+        # what FINAL's position moves by against flying on the offset held since FINAL began
+        n = float(np.linalg.norm(corr + (base[:2] - held[:2] if base is not None and held is not None else 0.0)))
         if n > c.lidar_lock_max_correction_m:
             self._lidar_count("correction_too_large")
             self._notice("warning", f"LiDAR lock would move FINAL's position {n:.2f} m: dropped, "
@@ -1790,7 +1815,7 @@ class Mission:
         self._handover = self._landing_sent = False
         self._lock_corr = np.zeros(2)  # a new site is mapped in the frame of now
         self._lock_refused = False
-        self._lidar_corr, self._lidar_refused = None, False
+        self._lidar_corr, self._lidar_refused, self._lidar_chain = None, False, None
         self._site_misses = 0
         self._odom_bad_since = None
         if site is None:

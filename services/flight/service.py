@@ -231,6 +231,7 @@ class FlightService(Service):
             return mi.Odometry(now, np.asarray(m.position_m, float), _yaw_from_quat(m.quat_xyzw), m.degenerate,
                                captured_s=_captured_s(m.stamp_ns, now),
                                lock_offset=None if m.lock_offset_m is None else np.asarray(m.lock_offset_m, float),
+                               lock_chain=int(m.lock_chain or 0),
                                lock_std_m=m.lock_std_m)
         if kind == "candidates":
             return mi.Candidates(now, m.seq, m.width, m.height, [

@@ -83,6 +83,12 @@ class LidarLockConfig:
     # bench_lidar_lock.py), and in the evaluation (session 19) a FINAL that crossed 9.4 m held
     # the 16 cm the LIO was off while crossing down to the ground (0.19 m against 0.05 m without)
     max_speed_m_s: float = 0.3
+    # A FINAL onto a site farther than max_distance_m (a third of the evaluation's) is never
+    # measured against the reference. Once the vehicle has been slow this long out there, the
+    # sweeps of that time become a new reference, a new ``chain``: its offsets are the walk since
+    # it, not since the site's choice, and flight carries the correction it held across (in the
+    # autopilot's frame, where the LIO's own error of the crossing is not). 0: no new chains
+    reanchor_s: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -97,8 +103,7 @@ class LockFix:
     measured: bool
     why: str = ""
     information_per_m: float = 0.0
-    upright_points: int = 0
-    yaw_rad: float = 0.0
+    chain: int = 0  # the reference it is against: 0 the site's own, then each re-anchoring
 
 
 class LidarLock:
@@ -115,6 +120,10 @@ class LidarLock:
         self._t_ns: int | None = None
         self._gen = 0
         self.ref_xyz = np.zeros(3)  # the vehicle's mean position over the reference sweeps
+        self.chain = 0
+        self._far: list[tuple[int, np.ndarray, np.ndarray]] = []  # slow sweeps out of reach (reanchor_s)
+        self._reanchoring = False
+        self._pending: tuple[VoxelMap, np.ndarray, int] | None = None  # a reference built, not yet in use
         self._building: threading.Thread | None = None
         self._mu = threading.Lock()
 
@@ -156,19 +165,23 @@ class LidarLock:
         if not self._recent:
             self.counts["no_reference"] += 1
             return False
-        pts = [p for _, p, _ in self._recent]
-        n_sweeps = len(pts)
-        self.ref_xyz = np.mean([v for _, _, v in self._recent], axis=0)  # where it was seen from
-        self._building = threading.Thread(target=self._build, args=(pts, n_sweeps, self._gen), name="lidar-lock",
-                                          daemon=True)
-        self._building.start()
+        self.chain = 0
+        self._building = self._spawn(list(self._recent), 0)
         if wait:
             self._building.join()
         self.counts["started"] += 1
         return True
 
-    def _build(self, pts: list[np.ndarray], n_sweeps: int, gen: int) -> None:
+    def _spawn(self, sweeps: list, chain: int) -> threading.Thread:
+        pts = [p for _, p, _ in sweeps]
+        xyz = np.mean([v for _, _, v in sweeps], axis=0)  # where it was seen from
+        th = threading.Thread(target=self._build, args=(pts, xyz, chain, self._gen), name="lidar-lock", daemon=True)
+        th.start()
+        return th
+
+    def _build(self, pts: list[np.ndarray], xyz: np.ndarray, chain: int, gen: int) -> None:
         s = self.s
+        n_sweeps = len(pts)
         try:
             ref = VoxelMap(voxel_m=s.voxel_m, max_points_per_voxel=30, radius_m=1e9,
                            plane_max_thickness_m=s.plane_max_thickness_m, plane_min_spread_m=s.plane_min_spread_m)
@@ -181,14 +194,23 @@ class LidarLock:
         with self._mu:
             if gen != self._gen:  # stopped meanwhile
                 return
-            self.ref = ref
-        log.info("LiDAR lock: reference of %d sweeps, %d voxels, %d planes", n_sweeps, ref.n,
-                 int(ref.plane_ok[: ref.n].sum()))
+            self._pending = (ref, xyz, chain)  # add_sweep takes it up (the sweep loop's thread)
+        log.info("LiDAR lock: reference %d of %d sweeps, %d voxels, %d planes, seen from (%.1f, %.1f, %.1f)",
+                 chain, n_sweeps, ref.n, int(ref.plane_ok[: ref.n].sum()), *xyz)
 
     @property
     def ready(self) -> bool:
-        """The reference is built (measuring)."""
-        return self.ref is not None
+        """The reference is built (measuring from the next sweep on)."""
+        return self.ref is not None or self._pending is not None
+
+    def _install(self) -> None:
+        with self._mu:
+            if self._pending is None:
+                return
+            (self.ref, self.ref_xyz, chain), self._pending = self._pending, None
+        if chain != self.chain:  # a new chain starts unmeasured: its first sweeps set its zero (flight's side)
+            self._x, self._P, self._reanchoring = None, np.zeros((2, 2)), False
+        self.chain = chain
 
     def stop(self) -> None:
         """End the lock (the sweeps remembered stay)."""
@@ -196,7 +218,8 @@ class LidarLock:
             self._gen += 1  # a build still running is dropped when it ends
             self._building = None
             self.ref = None
-        self._x, self._P, self._t_ns = None, np.zeros((2, 2)), None
+            self._x, self._P, self._t_ns = None, np.zeros((2, 2)), None
+            self._far, self._reanchoring, self.chain, self._pending = [], False, 0, None
 
     def clear(self) -> None:
         """End the lock and forget the sweeps remembered (the map frame changed)."""
@@ -212,22 +235,29 @@ class LidarLock:
         if not self.active:
             raise RuntimeError("LidarLock.add_sweep before start")
         pos = np.asarray(vehicle_xyz, np.float64).reshape(3)
+        self._install()
         if self.ref is None:
             self.counts["building"] += 1
             return self._fix(stamp_ns, False, "building")
         self._predict(int(stamp_ns))
-        if (float(np.hypot(*(pos[:2] - self.ref_xyz[:2]))) > self.s.max_distance_m
-                or pos[2] - self.ref_xyz[2] > self.s.max_climb_m):
+        moving = vehicle_velocity is not None and float(np.hypot(*np.asarray(vehicle_velocity, float)[:2])) > self.s.max_speed_m_s
+        far = float(np.hypot(*(pos[:2] - self.ref_xyz[:2]))) > self.s.max_distance_m
+        if far or pos[2] - self.ref_xyz[2] > self.s.max_climb_m:
             self.counts["out_of_reference"] += 1
+            if far and not moving and pos[2] - self.ref_xyz[2] <= self.s.max_climb_m:
+                self._far_sweep(int(stamp_ns), points_map, pos)
+            else:
+                self._far = []
             return self._fix(stamp_ns, False, "out_of_reference")
-        if vehicle_velocity is not None and float(np.hypot(*np.asarray(vehicle_velocity, float)[:2])) > self.s.max_speed_m_s:
+        self._far = []
+        if moving:
             self.counts["moving"] += 1  # not measured (see max_speed_m_s)
             return self._fix(stamp_ns, False, "moving")
         z = self._measure(np.asarray(points_map, np.float64), pos)
         if isinstance(z, str):
             self.counts[z] += 1
             return self._fix(stamp_ns, False, z)
-        dxy, R, info, n_up, yaw = z
+        dxy, R, info, _, _ = z
         if self._x is None:
             self._x, self._P = dxy, R
         else:
@@ -235,12 +265,30 @@ class LidarLock:
             v = dxy - self._x
             if float(v @ np.linalg.solve(S, v)) > self.s.gate_sigmas ** 2:
                 self.counts["gated"] += 1
-                return self._fix(stamp_ns, False, "gated", info, n_up, yaw)
+                return self._fix(stamp_ns, False, "gated", info)
             K = self._P @ np.linalg.inv(S)
             self._x = self._x + K @ v
             self._P = (np.eye(2) - K) @ self._P
         self.counts["measured"] += 1
-        return self._fix(stamp_ns, True, "", info, n_up, yaw)
+        return self._fix(stamp_ns, True, "", info)
+
+    def _far_sweep(self, stamp_ns: int, points_map: np.ndarray, pos: np.ndarray) -> None:
+        """Slow out of the reference's reach: after reanchor_s of such sweeps, a new chain from them."""
+        if self.s.reanchor_s <= 0 or self._reanchoring:
+            return
+        pts = np.asarray(points_map, np.float32)
+        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
+            return
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        n = self.s.reference_points_per_sweep
+        if pts.shape[0] > n:
+            pts = pts[self._rng.choice(pts.shape[0], n, replace=False)]
+        self._far.append((stamp_ns, pts, pos.copy()))
+        if stamp_ns - self._far[0][0] >= int(self.s.reanchor_s * 1e9):
+            self._reanchoring = True
+            self.counts["reanchored"] += 1
+            self._building = self._spawn(self._far, self.chain + 1)
+            self._far = []
 
     def _predict(self, t_ns: int) -> None:
         if self._t_ns is not None and self._x is not None:
@@ -248,10 +296,10 @@ class LidarLock:
             self._P = self._P + np.eye(2) * self.s.walk_m_sqrt_s ** 2 * dt
         self._t_ns = t_ns
 
-    def _fix(self, stamp_ns, measured, why, info=0.0, n_up=0, yaw=0.0) -> LockFix:
+    def _fix(self, stamp_ns, measured, why, info=0.0) -> LockFix:
         std = math.sqrt(float(np.max(np.linalg.eigvalsh(self._P)))) if self._x is not None else math.inf
         return LockFix(int(stamp_ns), None if self._x is None else self._x.copy(), std, measured, why,
-                       float(info), int(n_up), float(yaw))
+                       float(info), self.chain)
 
     def _measure(self, pts: np.ndarray, pos: np.ndarray):
         """(offset (2,), its covariance (2,2), information per m, upright points, yaw) or why not."""

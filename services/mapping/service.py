@@ -242,6 +242,7 @@ class LidarLockSettings(StrictModel):
     max_distance_m: float = Field(_LL.max_distance_m, gt=0)  # from where the reference was seen
     max_climb_m: float = Field(_LL.max_climb_m, ge=0)  # ... and above it
     max_speed_m_s: float = Field(_LL.max_speed_m_s, gt=0)  # sideways, faster: not measured
+    reanchor_s: float = Field(_LL.reanchor_s, ge=0)  # slow this long out of reach: a new chain (0: none)
     error_inflation: float = Field(_LL.error_inflation, ge=1)
 
     def core(self) -> LidarLockConfig:
@@ -504,7 +505,8 @@ class MappingService(Service):
                            n_features=int(res.n_features),
                            # only a sweep that measured it (see Odometry.lock_offset_m)
                            lock_offset_m=None if fix is None or not fix.measured else fix.offset_m,
-                           lock_std_m=None if fix is None or not fix.measured else float(fix.std_m))
+                           lock_std_m=None if fix is None or not fix.measured else float(fix.std_m),
+                           lock_chain=None if fix is None or not fix.measured else int(fix.chain))
         self.pub_odo.put(odo)
         self._last_odo = odo
         if res.map_rebuilt:

@@ -133,8 +133,10 @@ def test_non_finite_rejected_where_not_allowed():
 
 def test_odometry_lock_fields_round_trip_and_an_offset_needs_its_std():
     args = (1, "map", "body", np.zeros(3), np.array([0, 0, 0, 1.0]), np.zeros(3), np.zeros(3), np.eye(6), False, [], 10)
-    back = decode(encode(m.Odometry(*args, lock_offset_m=np.array([0.03, -0.01]), lock_std_m=0.012)))
-    assert np.allclose(back.lock_offset_m, [0.03, -0.01]) and back.lock_std_m == 0.012
+    back = decode(encode(m.Odometry(*args, lock_offset_m=np.array([0.03, -0.01]), lock_std_m=0.012, lock_chain=2)))
+    assert np.allclose(back.lock_offset_m, [0.03, -0.01]) and back.lock_std_m == 0.012 and back.lock_chain == 2
+    with pytest.raises(SchemaError, match="lock_chain"):
+        decode(encode(m.Odometry(*args, lock_offset_m=np.zeros(2), lock_std_m=0.01, lock_chain=-1)))
     assert decode(encode(m.Odometry(*args))).lock_offset_m is None  # older senders: no lock
     for std in (None, 0.0, -1.0):
         with pytest.raises(SchemaError, match="lock_std_m"):

@@ -2028,6 +2028,57 @@ def test_a_lidar_lock_no_longer_measured_is_held_against_the_autopilot_not_the_l
     assert r.mission.lidar_lock_counts.get("used", 0) >= 20 and not r.mission.lidar_lock_counts.get("correction_too_large")
 
 
+def test_a_later_lidar_lock_chain_carries_the_correction_held_onto_its_own_zero():
+    # chain 0 measures FINAL's first 3 s; then 2 s unmeasured (crossing: the LIO frame 0.2 m off
+    # the autopilot's); then mapping anchors chain 1 out there, whose offsets are the walk since
+    # its reference plus a constant of that reference's own (-0.1 m in y). Flight carries what it
+    # held onto the mean of chain 1's first 8 sweeps: the touchdown is off by the walk it did not
+    # see (2 cm/s over the 2 s gap and some of the settling: 5 cm, and the 0.5 s smoothing's lag
+    # on this steady walk, 1 cm when carried and 1 cm at the end: 7 cm), not the constant
+    class Chained(LidarWalk):
+        def odometry(self):
+            o = super().odometry()
+            if o.lock_offset is None:
+                return o
+            dt = self.t - self.t_walk
+            if dt < 3.0:
+                return o
+            if dt < 5.0:
+                return dataclasses.replace(o, position_map=o.position_map + [0.0, 0.2, 0.0], lock_offset=None,
+                                           lock_std_m=None)
+            return dataclasses.replace(o, lock_offset=-(self.walk()[:2] - [self.walk_m_s * 5.0, 0.0]) + [0.0, -0.1],
+                                       lock_chain=1)
+
+    r = Chained(M.MissionConfig(**FAST, lidar_lock=True), odom_offset=(3.0, -2.0, 0.0))
+    r.to_phase(M.FINAL)
+    r.run_until(lambda r: r.t_walk is not None and r.t - r.t_walk > 5.5, max_s=200, what="chain 1 settling")
+    assert r.mission.lidar_lock_counts.get("settling", 0) >= 4
+    r.run_until(lambda r: r.phase in (M.LANDED, M.DISARMED), max_s=200, what="touchdown")
+    off = r.vehicle.pos[:2] - r.target
+    walked = float(np.linalg.norm(r.walk()))
+    assert walked > 0.2, walked
+    assert abs(off[1]) < 0.01 and off[0] == pytest.approx(-0.07, abs=0.01), (off, walked)
+    assert r.mission.lidar_lock_counts.get("settling", 0) == 2 * 7, r.mission.lidar_lock_counts
+
+
+def test_a_lidar_lock_of_a_few_sweeps_is_not_taken():
+    # mapping measured 3 sweeps as FINAL began (then the vehicle crossed out of reach): under
+    # lidar_lock_settle_sweeps, so nothing is taken (one sweep's offset has a sample of the
+    # estimate's 2 cm white noise in it, and it would be held to the ground)
+    class Few(LidarWalk):
+        def odometry(self):
+            o = super().odometry()
+            if o.lock_offset is None or self.t - self.t_walk < 0.3:
+                return o
+            return dataclasses.replace(o, lock_offset=None, lock_std_m=None)
+
+    r = Few(M.MissionConfig(**FAST, lidar_lock=True), walk_m_s=0.01)
+    off = _land(r)
+    assert r.mission.lidar_lock_counts == {"settling": 3}, r.mission.lidar_lock_counts
+    walked = float(np.linalg.norm(r.walk()))  # to now: it goes on after the touchdown
+    assert 0.6 * walked < off <= walked, f"{off:.3f} m off: flown as without the lock, the walk ({walked:.3f} m) should show"
+
+
 @pytest.mark.parametrize("smooth_s", [0.5, 0.0])
 def test_the_lidar_lock_correction_is_smoothed_against_the_estimates_white_noise(smooth_s):
     # the autopilot's estimate jumps 2 cm at random each tick (GNSS white noise) and the LIO,

@@ -193,3 +193,37 @@ def test_sweeps_from_far_off_or_high_above_are_not_measured_and_crossings_counte
     f = lock.add_sweep(t + 200_000_000, _scene(rng), np.array([0.0, 0.0, 8.0]), np.array([0.1, 0.1, -0.5]))
     assert f.measured and lock.counts["moving"] == 1, f  # descending is not moving sideways
 
+
+
+def test_slow_out_of_reach_a_new_chain_is_anchored_and_measures_from_its_own_zero():
+    """A FINAL onto a site 8 m off (past max_distance_m): out there, slow for reanchor_s (1 s),
+    the sweeps become a new reference (chain 1), and the sweeps after it are measured against
+    it: the walk since then (3 cm), not the 4 cm walked before it. A sweep taken moving restarts
+    the wait."""
+    rng = np.random.default_rng(11)
+    lock = _started(rng)
+    far = np.array([8.0, 0.0, 8.0])
+    t = 10 * 100_000_000
+    f = lock.add_sweep(t, _scene(rng), np.array([0.0, 0.0, 8.0]))
+    assert f.measured and f.chain == 0, f
+    for _ in range(8):  # arriving: slow, out of reach
+        t += 100_000_000
+        f = lock.add_sweep(t, _scene(rng) + [0.04, 0.0, 0.0], far, np.array([0.1, 0.0, -0.3]))
+        assert f.why == "out_of_reference" and f.chain == 0, f
+    t += 100_000_000
+    lock.add_sweep(t, _scene(rng) + [0.04, 0.0, 0.0], far, np.array([0.5, 0.0, 0.0]))  # a last push: moving
+    assert not lock.counts["reanchored"]
+    for k in range(11):  # 1 s of slow sweeps from here (8 before the push would have made 1.7 s)
+        assert not lock.counts["reanchored"], k
+        t += 100_000_000
+        f = lock.add_sweep(t, _scene(rng) + [0.04, 0.0, 0.0], far, np.array([0.0, 0.1, -0.3]))
+    assert lock.counts["reanchored"] == 1 and f.chain == 0, (lock.counts, f)
+    lock._building.join(timeout=30)
+    for _ in range(5):
+        t += 100_000_000
+        f = lock.add_sweep(t, _scene(rng) + [0.07, 0.0, 0.0], far, np.array([0.0, 0.0, -0.3]))
+        assert f.measured and f.chain == 1, f
+        assert abs(f.offset_m[0] + 0.03) < 0.01 and abs(f.offset_m[1]) < 0.01, f
+    assert np.allclose(lock.ref_xyz, far) and lock.counts["reanchored"] == 1
+    lock.stop()
+    assert lock.chain == 0 and not lock.active
