@@ -793,6 +793,54 @@ def _vec(a, n: int, name: str) -> np.ndarray:
 # The mission
 # --------------------------------------------------------------------------------------------
 
+class LidarLockFollower:
+    """Flight's side of the LiDAR lock: from mapping's offsets, as what each moves FINAL's
+    position by against flying on the autopilot's estimate (``raw``, see Mission._on_lidar_lock),
+    the correction flown (``corr``, None before one), held between measurements.
+
+    Each chain of offsets (the first reference, then each one mapping anchors out of its reach)
+    is taken only after ``settle_sweeps`` of it, from their mean: one sweep's offset carries a
+    sample of the estimate's white noise (a closed-loop FINAL held one such for its whole
+    crossing). A later chain measures from a zero of its own, that mean, onto which the
+    correction held is carried (the walk in between is not seen). What is taken is smoothed
+    over ``smooth_s`` against the same noise. Pure; tools/bench/bench_lidar_lock.py flies it too."""
+
+    def __init__(self, settle_sweeps: int, smooth_s: float) -> None:
+        self.settle_sweeps, self.smooth_s = int(settle_sweeps), float(smooth_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self.corr: np.ndarray | None = None
+        self._t = 0.0
+        self._chain: int | None = None
+        self._carry = self._zero = self._sum = np.zeros(2)
+        self._n = 0
+        self._fresh = False  # the next accepted is a chain's first: not smoothed from the value carried
+
+    def propose(self, raw: np.ndarray, chain: int) -> np.ndarray | None:
+        """The correction this offset asks for; None while its chain settles."""
+        raw = np.asarray(raw, float)[:2]
+        if chain != self._chain:
+            self._chain, self._sum, self._n = chain, np.zeros(2), 0
+            self._carry = self.corr.copy() if self.corr is not None else np.zeros(2)
+        if self._n < self.settle_sweeps or self._n == 0:
+            self._sum, self._n = self._sum + raw, self._n + 1
+            if self._n < self.settle_sweeps:
+                return None
+            mean = self._sum / self._n
+            self._zero = np.zeros(2) if chain == 0 else mean
+            self._fresh = True
+            raw = mean  # the chain's first value: its mean, not the last sweep's
+        return self._carry + raw - self._zero
+
+    def accept(self, corr: np.ndarray, now_s: float) -> None:
+        if self.corr is not None and self.smooth_s > 0 and not self._fresh:
+            a = 1.0 - math.exp(-max(0.0, now_s - self._t) / self.smooth_s)
+            corr = self.corr + a * (np.asarray(corr, float) - self.corr)
+        self.corr, self._t, self._fresh = np.asarray(corr, float).copy(), now_s, False
+
+
+
 
 class Mission:
     """The landing mission. ``handle(event) -> list[Command]``; see the module docstring."""
@@ -872,13 +920,8 @@ class Mission:
         self._lock_t0 = 0.0
         self._lock_jumps = 0
         self._lock_refused = False
-        # the LiDAR lock's correction taken in this FINAL: what it moves FINAL's position by, in
-        # the autopilot's frame (see _on_lidar_lock), smoothed; and when it was last taken
-        self._lidar_corr: np.ndarray | None = None
-        self._lidar_t = 0.0
-        self._lidar_chain: int | None = None  # the chain of the offsets taken (see _on_lidar_lock)
-        self._lidar_carry = self._lidar_zero = self._lidar_settle_sum = np.zeros(2)
-        self._lidar_settle_n = 0
+        # the LiDAR lock's correction taken in this FINAL (see _on_lidar_lock)
+        self._lidar = LidarLockFollower(self.cfg.lidar_lock_settle_sweeps, self.cfg.lidar_lock_smooth_s)
         self._lidar_refused = False
         self.lidar_lock_counts: dict[str, int] = {}
         self.lock_counts: dict[str, int] = {}
@@ -912,7 +955,7 @@ class Mission:
             link_ok=self.link_ok,
             hold_kind=self._hold_kind if self.phase == HOLD else None,
             rejected_inputs=dict(self.rejected_inputs),
-            lock_correction_m=self._lidar_corr.copy() if self.phase == FINAL and self._lidar_corr is not None
+            lock_correction_m=self._lidar.corr.copy() if self.phase == FINAL and self._lidar.corr is not None
             else self._lock_corr.copy() if self.phase == FINAL and self._lock_anchor_seq is not None else None,
         )
 
@@ -1027,9 +1070,9 @@ class Mission:
             p = self._pos() + off
         else:
             p = self._pos() + self._final_offset
-        if self.phase == FINAL and self._lidar_corr is not None:
+        if self.phase == FINAL and self._lidar.corr is not None:
             p = p.copy()  # the autopilot's estimate in the site's frame, the lock's walk taken out
-            p[:2] = p[:2] + self._lidar_corr
+            p[:2] = p[:2] + self._lidar.corr
         elif self.phase == FINAL and self._lock_corr.any():
             p = p + np.array([self._lock_corr[0], self._lock_corr[1], 0.0])
         return p
@@ -1239,41 +1282,24 @@ class Mission:
         # final_position "lio") is that error's share taken out: the walk alone, which changes
         # slowly, so it is what is held between measurements (none while crossing, far off or
         # over open ground) and smoothed against the estimate's white noise.
-        # Each chain (the first reference, then each one mapping anchors out of its reach) is
-        # taken only after lidar_lock_settle_sweeps of it, from their mean: one sweep's offset
-        # carries a sample of the estimate's white noise (a closed-loop FINAL held one such for
-        # its whole crossing). A later chain measures from a zero of its own, that mean, onto
-        # which the correction held is carried (the walk in between is not seen).
         live, held = self._lio_offset(), self._final_offset
         base = live if c.final_position == "lio" or held is None else held
         raw = off + (live[:2] - base[:2]) if live is not None and base is not None else off.copy()
-        settled = chain == self._lidar_chain and self._lidar_settle_n >= c.lidar_lock_settle_sweeps
-        if chain != self._lidar_chain:
-            self._lidar_chain, self._lidar_settle_sum, self._lidar_settle_n = chain, np.zeros(2), 0
-            self._lidar_carry = self._lidar_corr.copy() if self._lidar_corr is not None else np.zeros(2)
-        if not settled:
-            self._lidar_settle_sum, self._lidar_settle_n = self._lidar_settle_sum + raw, self._lidar_settle_n + 1
-            if self._lidar_settle_n < c.lidar_lock_settle_sweeps:
-                self._lidar_count("settling")
-                return
-            mean = self._lidar_settle_sum / self._lidar_settle_n
-            self._lidar_zero = np.zeros(2) if chain == 0 else mean
-            raw = mean  # the chain's first value: its mean, not the last sweep's
-            self._lidar_corr = None  # not smoothed from the value carried
-        corr = self._lidar_carry + raw - self._lidar_zero
+        corr = self._lidar.propose(raw, chain)
+        if corr is None:
+            self._lidar_count("settling")
+            return
         # what FINAL's position moves by against flying on the offset held since FINAL began
         n = float(np.linalg.norm(corr + (base[:2] - held[:2] if base is not None and held is not None else 0.0)))
         if n > c.lidar_lock_max_correction_m:
             self._lidar_count("correction_too_large")
             self._notice("warning", f"LiDAR lock would move FINAL's position {n:.2f} m: dropped, "
                                     "flying on the estimate")
-            self._lidar_corr, self._lidar_refused = None, True
+            self._lidar.reset()
+            self._lidar_refused = True
             return
         self._lidar_count("used")
-        if self._lidar_corr is not None and c.lidar_lock_smooth_s > 0:
-            a = 1.0 - math.exp(-max(0.0, self.now_s - self._lidar_t) / c.lidar_lock_smooth_s)
-            corr = self._lidar_corr + a * (corr - self._lidar_corr)
-        self._lidar_corr, self._lidar_t = corr, self.now_s
+        self._lidar.accept(corr, self.now_s)
 
     def _lidar_count(self, what: str) -> None:
         self.lidar_lock_counts[what] = self.lidar_lock_counts.get(what, 0) + 1
@@ -1815,7 +1841,8 @@ class Mission:
         self._handover = self._landing_sent = False
         self._lock_corr = np.zeros(2)  # a new site is mapped in the frame of now
         self._lock_refused = False
-        self._lidar_corr, self._lidar_refused, self._lidar_chain = None, False, None
+        self._lidar.reset()
+        self._lidar_refused = False
         self._site_misses = 0
         self._odom_bad_since = None
         if site is None:

@@ -202,15 +202,9 @@ class FlightService(Service):
             if ev is not None:
                 self._dispatch(self.mission.handle(ev))
             if kind == "ground_lock":  # what the mission did with it, as health counters
-                for k, n in self.mission.lock_counts.items():
-                    if n > self._lock_counts.get(k, 0):
-                        self.stats.count(f"ground_lock_{k}", n - self._lock_counts.get(k, 0))
-                self._lock_counts = dict(self.mission.lock_counts)
+                self.stats.count_new("ground_lock_", self.mission.lock_counts, self._lock_counts)
             if kind == "odometry":
-                for k, n in self.mission.lidar_lock_counts.items():
-                    if n > self._lidar_counts.get(k, 0):
-                        self.stats.count(f"lidar_lock_{k}", n - self._lidar_counts.get(k, 0))
-                self._lidar_counts = dict(self.mission.lidar_lock_counts)
+                self.stats.count_new("lidar_lock_", self.mission.lidar_lock_counts, self._lidar_counts)
         if now >= self._next_tick:
             self._dispatch(self.mission.handle(mi.Tick(now)))
             self._next_tick = now + 1.0 / self.config.tick_hz

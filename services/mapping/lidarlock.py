@@ -11,13 +11,14 @@ ground holds only z. The offset that puts the sweep onto the reference is how fa
 vehicle's pose to be in the site's frame again, filtered over sweeps as a random walk.
 
 Where nothing upright is seen (flat open ground), x and y are not observable: the sweep is
-counted ``unobservable`` and the filter only predicts; the lock reports the offset it holds and
-its growing standard deviation. Sweeps seen from another view (over ``max_distance_m`` off or
-``max_climb_m`` above where the reference was seen) are not measured either: there the planes
-match other parts of the same trees. Offline on rendered FINAL descents (10 m -> 0.5 m) over
-four cluttered worlds the error against the truth was 1.1-1.3 cm on average where the walk
-since the reference was 6.7 cm, 15 cm at the end (``tools/bench/bench_lidar_lock.py``,
-BENCHMARKS.md). Sweeps taken while the vehicle crosses sideways are not measured either.
+counted ``unobservable`` and the filter only predicts. Sweeps taken while the vehicle crosses
+sideways are not measured, nor those seen from another view (over ``max_distance_m`` beside or
+``max_climb_m`` above where the reference was seen: there the planes match other parts of the
+same trees); slow out there for ``reanchor_s``, the lock starts a new chain from those sweeps
+(flight carries its correction across). Only a measured sweep's offset is published. Offline
+on rendered FINAL descents (10 m -> 0.5 m) over four cluttered worlds the error against the
+truth was 1.1-1.3 cm on average where the walk since the reference was 6.7 cm, 15 cm at the end
+(``tools/bench/bench_lidar_lock.py``, BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -67,15 +68,14 @@ class LidarLockConfig:
     max_offset_m: float = 0.5  # a larger offset is a wrong match, not the walk: sweep refused
     gate_sigmas: float = 4.0  # innovations beyond this many standard deviations are refused
     min_yaw_information: float = 1e4  # below (1/rad^2 units) the yaw is left out of the solve
-    # sweeps from farther than this from where the reference was seen (the vehicle's mean
-    # position over it), or from higher above it than max_climb_m, are not measured: the view
-    # changes and the planes are matched to other parts of the same things. In the evaluation
-    # (session 19, before this limit) a FINAL that climbed 20 m to transit 18 m drew a 0.3 m
-    # lock out of a 6 cm walk; the two onto sites 7.6 and 10 m off landed 0.18 and 0.10 m from
-    # them (0.02 and 0.05 m without the lock), the five onto sites 5-6.2 m off 0.006-0.067 m
-    # (0.06-0.19 m without; the largest gain, 0.19 -> 0.006 m, was 6.2 m off). Few landings
-    # either side: a limit read off the evaluation, not from a model of the view
-    max_distance_m: float = 7.0
+    # sweeps from farther than this sideways from where the reference was seen (the vehicle's
+    # mean position over it), or from higher above it than max_climb_m, are not measured: the
+    # view changes and the planes are matched to other parts of the same things. On rendered
+    # FINALs that crossed 5-8 m (bench_lidar_lock --manoeuvres final_transit, session 20) the
+    # sweeps measured from 5-7 m beside were 13-26 cm off the truth on average; with 2.5 m and a
+    # new chain out there flight's position error at the end was 7.5-13 cm against 9-18 cm
+    # with 7 m (14 cm without the lock); straight descents are not affected
+    max_distance_m: float = 2.5
     max_climb_m: float = 2.0
     # sweeps taken while the vehicle moves faster than this sideways neither go into the
     # reference (smeared by the motion) nor are measured ("moving"): on rendered FINALs that
@@ -83,11 +83,13 @@ class LidarLockConfig:
     # bench_lidar_lock.py), and in the evaluation (session 19) a FINAL that crossed 9.4 m held
     # the 16 cm the LIO was off while crossing down to the ground (0.19 m against 0.05 m without)
     max_speed_m_s: float = 0.3
-    # A FINAL onto a site farther than max_distance_m (a third of the evaluation's) is never
-    # measured against the reference. Once the vehicle has been slow this long out there, the
-    # sweeps of that time become a new reference, a new ``chain``: its offsets are the walk since
-    # it, not since the site's choice, and flight carries the correction it held across (in the
-    # autopilot's frame, where the LIO's own error of the crossing is not). 0: no new chains
+    # A FINAL onto a site farther than max_distance_m is not measured against the reference.
+    # Once the vehicle has been slow this long out there, the sweeps of that time become a new
+    # reference, a new ``chain``: its offsets are the walk since it, not since the site's
+    # choice, and flight carries the correction it held across (in the autopilot's frame, where
+    # the LIO's own error of the crossing is not). 0: no new chains. Linking the new reference
+    # to the old one by the old one's offsets over the same sweeps (so the chain goes on) was
+    # tried and left out: from beside the old view those offsets are the biased ones
     reanchor_s: float = 1.0
 
 
@@ -103,7 +105,7 @@ class LockFix:
     measured: bool
     why: str = ""
     information_per_m: float = 0.0
-    chain: int = 0  # the reference it is against: 0 the site's own, then each re-anchoring
+    chain: int = 0  # the reference it is against: 0 the site's own (and those linked to it), then each new one
 
 
 class LidarLock:
@@ -121,9 +123,9 @@ class LidarLock:
         self._gen = 0
         self.ref_xyz = np.zeros(3)  # the vehicle's mean position over the reference sweeps
         self.chain = 0
-        self._far: list[tuple[int, np.ndarray, np.ndarray]] = []  # slow sweeps out of reach (reanchor_s)
+        self._gather: list[tuple[int, np.ndarray, np.ndarray]] = []  # slow sweeps out of reach (reanchor_s)
         self._reanchoring = False
-        self._pending: tuple[VoxelMap, np.ndarray, int] | None = None  # a reference built, not yet in use
+        self._pending: tuple[VoxelMap, np.ndarray, int] | None = None  # built, not yet in use
         self._building: threading.Thread | None = None
         self._mu = threading.Lock()
 
@@ -165,7 +167,6 @@ class LidarLock:
         if not self._recent:
             self.counts["no_reference"] += 1
             return False
-        self.chain = 0
         self._building = self._spawn(list(self._recent), 0)
         if wait:
             self._building.join()
@@ -173,8 +174,8 @@ class LidarLock:
         return True
 
     def _spawn(self, sweeps: list, chain: int) -> threading.Thread:
-        pts = [p for _, p, _ in sweeps]
-        xyz = np.mean([v for _, _, v in sweeps], axis=0)  # where it was seen from
+        pts = [w[1] for w in sweeps]
+        xyz = np.mean([w[2] for w in sweeps], axis=0)  # where it was seen from
         th = threading.Thread(target=self._build, args=(pts, xyz, chain, self._gen), name="lidar-lock", daemon=True)
         th.start()
         return th
@@ -209,8 +210,8 @@ class LidarLock:
                 return
             (self.ref, self.ref_xyz, chain), self._pending = self._pending, None
         if chain != self.chain:  # a new chain starts unmeasured: its first sweeps set its zero (flight's side)
-            self._x, self._P, self._reanchoring = None, np.zeros((2, 2)), False
-        self.chain = chain
+            self._x, self._P = None, np.zeros((2, 2))
+        self.chain, self._reanchoring = chain, False
 
     def stop(self) -> None:
         """End the lock (the sweeps remembered stay)."""
@@ -219,7 +220,7 @@ class LidarLock:
             self._building = None
             self.ref = None
             self._x, self._P, self._t_ns = None, np.zeros((2, 2)), None
-            self._far, self._reanchoring, self.chain, self._pending = [], False, 0, None
+            self._gather, self._reanchoring, self.chain, self._pending = [], False, 0, None
 
     def clear(self) -> None:
         """End the lock and forget the sweeps remembered (the map frame changed)."""
@@ -242,14 +243,15 @@ class LidarLock:
         self._predict(int(stamp_ns))
         moving = vehicle_velocity is not None and float(np.hypot(*np.asarray(vehicle_velocity, float)[:2])) > self.s.max_speed_m_s
         far = float(np.hypot(*(pos[:2] - self.ref_xyz[:2]))) > self.s.max_distance_m
-        if far or pos[2] - self.ref_xyz[2] > self.s.max_climb_m:
+        climbed = pos[2] - self.ref_xyz[2] > self.s.max_climb_m
+        if far or climbed:
             self.counts["out_of_reference"] += 1
-            if far and not moving and pos[2] - self.ref_xyz[2] <= self.s.max_climb_m:
-                self._far_sweep(int(stamp_ns), points_map, pos)
+            if far and not moving and not climbed:
+                self._gather_sweep(int(stamp_ns), points_map, pos)
             else:
-                self._far = []
+                self._gather = []  # a new reference is made of slow sweeps in a row
             return self._fix(stamp_ns, False, "out_of_reference")
-        self._far = []
+        self._gather = []
         if moving:
             self.counts["moving"] += 1  # not measured (see max_speed_m_s)
             return self._fix(stamp_ns, False, "moving")
@@ -272,8 +274,8 @@ class LidarLock:
         self.counts["measured"] += 1
         return self._fix(stamp_ns, True, "", info)
 
-    def _far_sweep(self, stamp_ns: int, points_map: np.ndarray, pos: np.ndarray) -> None:
-        """Slow out of the reference's reach: after reanchor_s of such sweeps, a new chain from them."""
+    def _gather_sweep(self, stamp_ns: int, points_map: np.ndarray, pos: np.ndarray) -> None:
+        """Slow out of the reference's reach: after reanchor_s of such sweeps, a new chain of them."""
         if self.s.reanchor_s <= 0 or self._reanchoring:
             return
         pts = np.asarray(points_map, np.float32)
@@ -283,12 +285,12 @@ class LidarLock:
         n = self.s.reference_points_per_sweep
         if pts.shape[0] > n:
             pts = pts[self._rng.choice(pts.shape[0], n, replace=False)]
-        self._far.append((stamp_ns, pts, pos.copy()))
-        if stamp_ns - self._far[0][0] >= int(self.s.reanchor_s * 1e9):
+        self._gather.append((stamp_ns, pts, pos.copy()))
+        if stamp_ns - self._gather[0][0] >= int(self.s.reanchor_s * 1e9):
             self._reanchoring = True
             self.counts["reanchored"] += 1
-            self._building = self._spawn(self._far, self.chain + 1)
-            self._far = []
+            self._building = self._spawn(self._gather, self.chain + 1)
+            self._gather = []
 
     def _predict(self, t_ns: int) -> None:
         if self._t_ns is not None and self._x is not None:

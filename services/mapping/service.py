@@ -439,14 +439,8 @@ class MappingService(Service):
 
     def _sync_lio_counters(self) -> None:
         # the core counts by name; its drops go to health drops, the rest to counters
-        for k, v in self.lio.stats.items():
-            d = v - self._lio_counts.get(k, 0)
-            if d > 0:
-                if k.startswith(("dropped_", "points_dropped")) or k == "imu_gaps":
-                    self.stats.drop(f"lio:{k}", n=d)
-                else:
-                    self.stats.count(f"lio:{k}", d)
-            self._lio_counts[k] = v
+        self.stats.count_new("lio:", self.lio.stats, self._lio_counts,
+                             lambda k: k.startswith(("dropped_", "points_dropped")) or k == "imu_gaps")
 
     # ---- main loop --------------------------------------------------------------------------
     def step(self, timeout_s: float) -> None:
@@ -558,11 +552,7 @@ class MappingService(Service):
             lock.stop()
             return None
         finally:
-            for k, v in lock.counts.items():  # the core counts by name: health counters
-                d = v - self._lock_counts.get(k, 0)
-                if d > 0:
-                    self.stats.count(f"lidar_lock:{k}", d)
-                self._lock_counts[k] = v
+            self.stats.count_new("lidar_lock:", lock.counts, self._lock_counts)  # the core counts by name
 
     def _look(self, points_map: np.ndarray, vehicle_xyz: np.ndarray) -> None:
         """The close look at the site flight is descending onto (closelook.py), per sweep."""

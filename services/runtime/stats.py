@@ -6,6 +6,7 @@ import logging
 import threading
 import time
 from collections import defaultdict, deque
+from collections.abc import Callable, Mapping
 
 log = logging.getLogger(__name__)
 
@@ -24,6 +25,19 @@ class Stats:
     def count(self, name: str, n: int = 1) -> None:
         with self._lock:
             self.counters[name] += n
+
+    def count_new(self, prefix: str, totals: Mapping[str, int], seen: dict[str, int],
+                  is_drop: Callable[[str], bool] | None = None) -> None:
+        """Running totals a core keeps by name, into counters ``prefix + name``: what each grew
+        by since ``seen`` (updated in place); names ``is_drop`` picks go to the drops instead."""
+        for k, v in list(totals.items()):
+            d = int(v) - seen.get(k, 0)
+            if d > 0:
+                if is_drop is not None and is_drop(k):
+                    self.drop(prefix + k, n=d)
+                else:
+                    self.count(prefix + k, d)
+            seen[k] = int(v)
 
     def set(self, name: str, value: int) -> None:
         """A gauge: the counter `name` is `value` now (a size, not a count of events)."""

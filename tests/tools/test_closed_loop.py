@@ -8,7 +8,7 @@ About one to two minutes on the 2-core CI machine. The touchdown goal of the 30-
 evaluation (0.05 m) is in BENCHMARKS.md; this test holds the physical envelope of a landing
 that did not go wrong: on safe ground, within the site margin (0.2 m) and the simulated GNSS
 walk of the chosen site, with the LiDAR lock and the ground lock (both off by default, on
-here so that they are flown with the real processes) used, gently.
+here so that they are flown with the real processes), gently.
 """
 
 from __future__ import annotations
@@ -48,14 +48,17 @@ def test_short_closed_loop_lands_on_safe_ground(tmp_path):
     assert used >= 10, f"the ground lock was used on {used} frames ({res.ground_lock}): {detail}"
     # the LiDAR lock (mapping's registration of FINAL's sweeps against those before it; the tree
     # and the car 15-20 m off hold x and y) comes before the ground lock where it is sure. The
-    # site lies 4-8 m from where MAP ended (run to run); from over 7 m off (max_distance_m) the
-    # sweeps are not measured, and then none may be used
-    used = res.ground_lock.get("flight", {}).get("lidar_lock_used", 0)
+    # site lies 4-8 m from where MAP ended (run to run): from over 2.5 m beside (max_distance_m)
+    # the sweeps are not measured against that reference, and over the site a new chain is
+    # anchored (mapping's "reanchored"). Mapping must have measured, and flight judged what it
+    # sent: taken, settling, or unsure (with the tree and the car 15-20 m off the upright
+    # information is weak, so how many are taken varies run to run: 0-14 of 15-33 here)
+    fl = {k.split("_", 2)[2]: n for k, n in res.ground_lock.get("flight", {}).items() if k.startswith("lidar_lock_")}
     ll = {k.split(":", 1)[1]: n for k, n in res.ground_lock.get("mapping", {}).items() if k.startswith("lidar_lock:")}
     assert ll.get("started") == 1, f"the LiDAR lock did not start once in FINAL ({res.ground_lock}): {detail}"
-    far = ll.get("out_of_reference", 0) > ll.get("measured", 0)
-    assert far or used >= 5, f"the LiDAR lock was used on {used} sweeps ({res.ground_lock}): {detail}"
-    assert used <= ll.get("measured", 0), f"flight used sweeps mapping did not measure ({res.ground_lock})"
+    assert ll.get("measured", 0) >= 10, f"the LiDAR lock measured little ({res.ground_lock}): {detail}"
+    judged = sum(fl.get(k, 0) for k in ("used", "settling", "unsure", "correction_too_large"))
+    assert judged >= 0.5 * ll["measured"], f"flight judged {judged} of {ll['measured']} offsets ({res.ground_lock})"
     walk = float(np.hypot(*res.gnss_drift_m))
     assert res.dist_to_chosen_m <= 0.2 + walk, f"{res.dist_to_chosen_m:.3f} m from the chosen site (the GNSS " \
                                                f"walked {walk:.3f} m): {detail}"

@@ -31,6 +31,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from services.flight.mission import LidarLockFollower, MissionConfig  # noqa: E402
 from services.mapping.lidarlock import LidarLock, LidarLockConfig  # noqa: E402
 from services.mapping.lio import LioConfig, LioPipeline  # noqa: E402
 from services.mapping.lio.geometry import rot_to_quat_xyzw  # noqa: E402
@@ -62,6 +63,9 @@ def run_flight(world: str, seed: int = 11, cache: str | None = None,
     rng = np.random.default_rng(seed)
     cov = np.diag([0.05 ** 2] * 2 + [0.2 ** 2] + [math.radians(2.0) ** 2] * 3)
     lock = LidarLock(settings, seed=seed)
+    mc = MissionConfig()
+    follow = LidarLockFollower(mc.lidar_lock_settle_sweeps, mc.lidar_lock_smooth_s)
+    held = None  # flight's LIO-minus-autopilot offset held from FINAL's start
     walk = np.zeros(3)
     last_ns = None
     ref_err: list[np.ndarray] = []
@@ -91,19 +95,39 @@ def run_flight(world: str, seed: int = 11, cache: str | None = None,
         fix = lock.add_sweep(res.stamp_ns, res.points_map, res.T_map_body[:3, 3], res.velocity_map_m_s)
         ms = (time.perf_counter() - t0) * 1e3
         truth = (np.mean(ref_err, axis=0) - err)[:2]
+        # flight's side (services/flight/mission.py): the estimate p with the held offset, and
+        # the lock's correction of it taken as flight takes it; its error against the truth in
+        # the site's frame (the truth moved by the LIO's error over the reference)
+        live = res.T_map_body[:3, 3] - p
+        held = live.copy() if held is None else held
+        if fix.measured and fix.std_m <= mc.lidar_lock_max_std_m:
+            c = follow.propose(fix.offset_m + (live - held)[:2], fix.chain)
+            if c is not None and float(np.hypot(*c)) <= mc.lidar_lock_max_correction_m:
+                follow.accept(c, t_s)
+        flown = (p + held - T[:3, 3] - np.mean(ref_err, axis=0))[:2]
+        corr = follow.corr if follow.corr is not None else np.zeros(2)
+        # a later chain's offsets start from a zero of their own (flight carries its correction
+        # onto it): not comparable with the truth here, counted
         rows.append({"t_s": round(t_s, 2), "height_m": round(float(T[2, 3] - p0[2] + 10.0), 2),
-                     "walk_m": float(np.hypot(*truth)), "measured": fix.measured, "why": fix.why,
-                     "lock_err_m": None if fix.offset_m is None else float(np.hypot(*(fix.offset_m - truth))),
-                     "std_m": fix.std_m, "info_per_m": fix.information_per_m, "ms": ms})
+                     "walk_m": float(np.hypot(*truth)), "measured": fix.measured, "why": fix.why, "chain": fix.chain,
+                     "lock_err_m": None if fix.offset_m is None or fix.chain else float(np.hypot(*(fix.offset_m - truth))),
+                     "std_m": fix.std_m, "info_per_m": fix.information_per_m, "ms": ms,
+                     "flown_err_m": float(np.hypot(*(flown + corr))), "flown_err_without_m": float(np.hypot(*flown))})
     errs = np.array([r["lock_err_m"] for r in rows if r["lock_err_m"] is not None])
     walks = np.array([r["walk_m"] for r in rows])
     return {
         "world": world, "manoeuvre": manoeuvre, "sweeps": len(rows), "measured": sum(r["measured"] for r in rows),
+        "later_chains": sum(r["chain"] > 0 for r in rows),
         "walk_mean_m": float(walks.mean()), "walk_final_m": float(walks[-1]),
         "lock_err_mean_m": float(errs.mean()) if errs.size else None,
         "lock_err_p95_m": float(np.percentile(errs, 95)) if errs.size else None,
         "lock_err_final_m": rows[-1]["lock_err_m"],
         "ms_median": float(np.median([r["ms"] for r in rows])),
+        # flight's position error with the lock taken and without (the last second: the touchdown)
+        "flown_err_mean_m": float(np.mean([r["flown_err_m"] for r in rows])),
+        "flown_err_without_mean_m": float(np.mean([r["flown_err_without_m"] for r in rows])),
+        "flown_err_end_m": float(np.mean([r["flown_err_m"] for r in rows[-10:]])),
+        "flown_err_without_end_m": float(np.mean([r["flown_err_without_m"] for r in rows[-10:]])),
         "why": dict(lock.counts), "rows": rows,
     }
 
@@ -111,12 +135,15 @@ def run_flight(world: str, seed: int = 11, cache: str | None = None,
 def markdown(results: list[dict]) -> str:
     def f(v):
         return "-" if v is None else f"{v:.3f}"
-    lines = ["| flight | sweeps measured | walk mean m | walk at the end m | lock error mean m | p95 m | "
-             "at the end m | ms per sweep |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| flight | sweeps measured (later chains) | walk mean m | walk at the end m | lock error mean m | p95 m | "
+             "at the end m | flown error mean m, with / without | last 1 s m, with / without | ms per sweep |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
-        lines.append(f"| {r['manoeuvre']}, {r['world']} | {r['measured']}/{r['sweeps']} | {f(r['walk_mean_m'])} | "
-                     f"{f(r['walk_final_m'])} | {f(r['lock_err_mean_m'])} | {f(r['lock_err_p95_m'])} | "
-                     f"{f(r['lock_err_final_m'])} | {r['ms_median']:.1f} |")
+        lines.append(f"| {r['manoeuvre']}, {r['world']} | {r['measured']}/{r['sweeps']} ({r['later_chains']}) | "
+                     f"{f(r['walk_mean_m'])} | {f(r['walk_final_m'])} | {f(r['lock_err_mean_m'])} | "
+                     f"{f(r['lock_err_p95_m'])} | {f(r['lock_err_final_m'])} | {f(r['flown_err_mean_m'])} / "
+                     f"{f(r['flown_err_without_mean_m'])} | {f(r['flown_err_end_m'])} / "
+                     f"{f(r['flown_err_without_end_m'])} | {r['ms_median']:.1f} |")
     return "\n".join(lines)
 
 
@@ -128,9 +155,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="final: straight down from 10 m; final_transit: 5 m over, then down")
     ap.add_argument("--cache", default=None, help="folder for rendered flights (npz)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--settings", type=json.loads, default={},
+                    help='LidarLockConfig fields as JSON, e.g. \'{"reanchor_s": 0}\'')
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    results = [run_flight(w, args.seed, args.cache, manoeuvre=m) for m in args.manoeuvres for w in args.worlds]
+    settings = LidarLockConfig(**args.settings)
+    results = [run_flight(w, args.seed, args.cache, settings, manoeuvre=m) for m in args.manoeuvres for w in args.worlds]
     sys.stdout.write(markdown(results) + "\n")
     if args.json:
         with open(args.json, "w") as fh:

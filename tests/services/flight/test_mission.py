@@ -1981,19 +1981,19 @@ def test_an_unsure_lidar_lock_is_held_not_taken_and_a_large_one_refused():
     r.to_phase(M.FINAL)
     r.lock_error = np.array([0.0, 0.04])
     r.run_until(lambda r: r.mission.lidar_lock_counts.get("used", 0) >= 5, max_s=200, what="lock in use")
-    held = r.mission._lidar_corr.copy()
+    held = r.mission._lidar.corr.copy()
     assert np.allclose(held, [0.0, 0.04])
     r.run(0.5)
     assert np.allclose(r.mission.state().lock_correction_m, held), "reported as the correction in use"
     r.lock_std, r.lock_error = 0.2, np.array([0.0, 0.25])  # over open ground: the lock only predicts
     r.run(1.0)
-    assert r.mission.lidar_lock_counts.get("unsure", 0) >= 9 and np.allclose(r.mission._lidar_corr, held)
+    assert r.mission.lidar_lock_counts.get("unsure", 0) >= 9 and np.allclose(r.mission._lidar.corr, held)
     r.lock_std = 0.01
     out = []
     for _ in range(10):  # the offset creeps past the site's margin
         r.lock_error = r.lock_error + [0.0, 0.02]
         out += r.tick()
-    assert r.mission.lidar_lock_counts.get("correction_too_large") == 1 and r.mission._lidar_corr is None
+    assert r.mission.lidar_lock_counts.get("correction_too_large") == 1 and r.mission._lidar.corr is None
     assert any("LiDAR lock" in c.text for c in r.of(M.Notice, out))
     n_used = r.mission.lidar_lock_counts["used"]
     r.lock_error = np.zeros(2)
@@ -2098,7 +2098,7 @@ def test_the_lidar_lock_correction_is_smoothed_against_the_estimates_white_noise
     corr = []
     for _ in range(40):
         r.tick()
-        corr.append(r.mission._lidar_corr.copy())
+        corr.append(r.mission._lidar.corr.copy())
     jitter = float(np.sqrt(np.sum(np.var(corr, axis=0))))
     if smooth_s:
         assert jitter < 0.01, jitter

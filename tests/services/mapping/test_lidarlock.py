@@ -180,8 +180,8 @@ def test_sweeps_from_far_off_or_high_above_are_not_measured_and_crossings_counte
     rng = np.random.default_rng(7)
     lock = _started(rng)
     t = 10**9
-    for pos, why in (((0.0, 0.0, 8.0), ""), ((7.5, 0.0, 8.0), "out_of_reference"), ((0.0, 0.0, 10.5), "out_of_reference"),
-                     ((4.5, 4.5, 9.5), ""), ((0.0, 0.0, 1.0), "")):
+    for pos, why in (((0.0, 0.0, 8.0), ""), ((3.0, 0.0, 8.0), "out_of_reference"), ((0.0, 0.0, 10.5), "out_of_reference"),
+                     ((1.5, 1.5, 9.5), ""), ((0.0, 0.0, 1.0), "")):
         t += 100_000_000
         f = lock.add_sweep(t, _scene(rng), np.array(pos))
         assert f.why == why and f.measured == (why == ""), (pos, f)
@@ -227,3 +227,4 @@ def test_slow_out_of_reach_a_new_chain_is_anchored_and_measures_from_its_own_zer
     assert np.allclose(lock.ref_xyz, far) and lock.counts["reanchored"] == 1
     lock.stop()
     assert lock.chain == 0 and not lock.active
+
