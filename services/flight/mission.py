@@ -793,6 +793,7 @@ def _vec(a, n: int, name: str) -> np.ndarray:
 # The mission
 # --------------------------------------------------------------------------------------------
 
+
 class LidarLockFollower:
     """Flight's side of the LiDAR lock: from mapping's offsets, as what each moves FINAL's
     position by against flying on the autopilot's estimate (``raw``, see Mission._on_lidar_lock),
@@ -838,8 +839,6 @@ class LidarLockFollower:
             a = 1.0 - math.exp(-max(0.0, now_s - self._t) / self.smooth_s)
             corr = self.corr + a * (np.asarray(corr, float) - self.corr)
         self.corr, self._t, self._fresh = np.asarray(corr, float).copy(), now_s, False
-
-
 
 
 class Mission:

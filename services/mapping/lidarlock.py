@@ -105,7 +105,7 @@ class LockFix:
     measured: bool
     why: str = ""
     information_per_m: float = 0.0
-    chain: int = 0  # the reference it is against: 0 the site's own (and those linked to it), then each new one
+    chain: int = 0  # the reference it is against: 0 the site's own, then each one anchored out of its reach
 
 
 class LidarLock:

@@ -7,12 +7,16 @@ of the hover's last ``reference_s`` are remembered, the lock starts when the des
 every later sweep is measured. The truth of the offset is the LIO pose's error against the truth
 at the reference (mean over its sweeps) less the same at the sweep: what the lock should add.
 Reported per world: the walk since the reference (what FINAL flies off by without the lock),
-the lock's error, the share of sweeps measured, and the lock's time per sweep. ``--manoeuvres
-final_transit`` flies 5 m over at up to 1.5 m/s before coming down; there the bench's own LIO
-runs 0.3-0.5 m off the truth while crossing, so its error column is mostly the LIO's, not the
-lock's (the lock does not measure while crossing).
+the lock's error (chain 0's: a later chain's offsets start from a zero of their own), the share
+of sweeps measured, the lock's time per sweep, and flight's position error against the truth in
+the site's frame with the lock taken as flight takes it (``LidarLockFollower``: the estimate
+plus the offset held from FINAL's start plus the correction) and without it, over the descent
+and over its last second. ``--manoeuvres final_transit`` flies 5-8 m over at up to 1.5 m/s
+before coming down (the lock does not measure while crossing, and from over max_distance_m
+beside the reference it anchors a new chain). ``--settings JSON`` sets LidarLockConfig fields.
 
-    python -m tools.bench.bench_lidar_lock [--worlds default random:1 ...] [--cache DIR] [--json F]
+    python -m tools.bench.bench_lidar_lock [--worlds default random:1 ...] [--manoeuvres final final_transit]
+        [--cache DIR] [--json F] [--settings '{"max_distance_m": 7.0}']
 """
 
 from __future__ import annotations
