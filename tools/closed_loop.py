@@ -122,7 +122,7 @@ class TrialResult:
     dist_to_chosen_less_gnss_drift_m: float | None
     dist_to_area_centre_m: float | None
     area_centre_world: list[float] | None
-    # FINAL's last lock correction (the LiDAR lock's, else the ground lock's; map x/y), and the
+    # the lock correction flown at the end of FINAL (the LiDAR lock's, else the ground lock's; map x/y), and the
     # distance to the chosen site the touchdown would have had without it: the touchdown moved
     # back by it, the same control error assumed (a counterfactual, paired in the same landing)
     lock_correction_m: list[float] | None
@@ -491,11 +491,10 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
             less_drift = float(np.hypot(*(td_xy[:2] + drift - chosen_w[:2])))
     centre = _area_centre(safemap, float(td_xy[0]), float(td_xy[1])) if td is not None else None
     corr = None
-    for _, s in w.states:  # the last correction of the last FINAL
+    for _, s in w.states:  # the correction flown at the end of the last FINAL (None: none then, or refused)
         if s.phase == "FINAL":
-            corr = None if s.stamp_ns == final_start_ns else corr
-            if getattr(s, "lock_correction_m", None) is not None:
-                corr = np.asarray(s.lock_correction_m, float)[:2]
+            c_ = getattr(s, "lock_correction_m", None)
+            corr = None if c_ is None else np.asarray(c_, float)[:2]
     without = None
     if corr is not None and td is not None and chosen_w is not None:
         # flown on (estimate + correction) -> the site: the vehicle sat `corr` short of where it

@@ -224,17 +224,17 @@ class MissionConfig:
     # The LiDAR lock (mapping/odometry lock_offset_m, services/mapping/lidarlock.py): in FINAL
     # mapping registers each sweep against the sweeps of the seconds before FINAL, so it sees the
     # autopilot's walk since the site was chosen wherever something upright stands round the
-    # site, and FINAL flies on the LIO's frame moved by it. An offset with a standard deviation
-    # over lidar_lock_max_std_m is not taken (the last one taken is held: over open ground
-    # low down the lock only predicts); one over lidar_lock_max_correction_m is refused for the
-    # rest of this FINAL. It comes before the ground lock when both are on. On rendered FINAL
-    # descents it was 1-2 cm off the truth on average where the walk was 8.5 cm, 17 cm at the
-    # end (tools/bench/bench_lidar_lock.py). Off by default: in the closed loop (session 19,
-    # five partial evaluations) one setting took the mean touchdown from 0.120 to 0.076 m over
-    # 13 trials, the others did no better than flying without it, and it held corrections that
-    # were wrong: measured while crossing to a site (the LIO's own error then, gone after) and
-    # kept once the vehicle was past where they can be measured, or measured low down where the
-    # view is another one (BENCHMARKS.md). CI flies it (tests/tools/test_closed_loop.py).
+    # site. Flight takes each offset as what it moves FINAL's position by against flying on the
+    # estimate with its held offset (LidarLockFollower: the LIO's own error of the moment
+    # cancels), holds that between measurements, and carries it onto a new chain. An offset with
+    # a standard deviation over lidar_lock_max_std_m is not taken; one over
+    # lidar_lock_max_correction_m is refused for the rest of this FINAL. It comes before the
+    # ground lock when both are on. On rendered FINAL descents flight's position was 3.3-5.1 cm
+    # off the truth in the last second with it against 14 cm without (tools/bench/
+    # bench_lidar_lock.py). Off by default: in the 30-trial evaluation (session 20) the touchdown
+    # was 0.126 m from the chosen site with it against 0.128 m without (nearer in 10, farther in
+    # 15): in the live system the lock drifts from the walk by up to 12 cm low down, which the
+    # bench at the same place does not (BENCHMARKS.md). CI flies it (tests/tools/test_closed_loop.py).
     lidar_lock: bool = False
     lidar_lock_max_std_m: float = 0.05
     lidar_lock_max_correction_m: float = 0.3  # the site's margin: more is an error, not the walk

@@ -52,9 +52,11 @@ WHITE_M = (0.02, 0.02, 0.04)
 
 
 def run_flight(world: str, seed: int = 11, cache: str | None = None,
-               settings: LidarLockConfig | None = None, manoeuvre: str = "final") -> dict:
+               settings: LidarLockConfig | None = None, manoeuvre: str = "final", prior_lag_s: float = 0.0,
+               site_m: tuple[float, float] | None = None) -> dict:
     """One flight: per-sweep lock fixes against the truth, and a summary."""
-    spec = FlightSpec(f"{manoeuvre}_{world.replace(':', '')}", world, manoeuvre, 26.0, seed=seed)
+    name = f"{manoeuvre}_{world.replace(':', '')}" + ("" if site_m is None else f"_at{site_m[0]:+.0f}{site_m[1]:+.0f}")
+    spec = FlightSpec(name, world, manoeuvre, 26.0, seed=seed, site_m=None if site_m is None else tuple(site_m))
     fl = load_or_render(spec, cache)
     p0, R0 = fl.initial_pose()
     # the mapping service's LIO settings (services/mapping/service.py LioSettings)
@@ -81,8 +83,10 @@ def run_flight(world: str, seed: int = 11, cache: str | None = None,
         dt = 0.1 if last_ns is None else (t_end - last_ns) * 1e-9
         last_ns = t_end
         walk = walk + np.asarray(WALK_M_SQRT_S) * math.sqrt(dt) * rng.standard_normal(3)
+        # the autopilot's pose as the LIO gets it: prior_lag_s late (telemetry's latency)
+        Tp = T if prior_lag_s <= 0 else fl.truth_T(np.array([t_end - int(prior_lag_s * 1e9)]))[0]
         p = T[:3, 3] + walk + np.asarray(WHITE_M) * rng.standard_normal(3)
-        pipe.add_prior(t_end, p, rot_to_quat_xyzw(T[:3, :3]), cov)
+        pipe.add_prior(t_end, Tp[:3, 3] + (p - T[:3, 3]), rot_to_quat_xyzw(Tp[:3, :3]), cov)
         res = pipe.register_sweep(st, xyz, toff, ring)
         if res is None:
             continue
@@ -120,7 +124,7 @@ def run_flight(world: str, seed: int = 11, cache: str | None = None,
     errs = np.array([r["lock_err_m"] for r in rows if r["lock_err_m"] is not None])
     walks = np.array([r["walk_m"] for r in rows])
     return {
-        "world": world, "manoeuvre": manoeuvre, "sweeps": len(rows), "measured": sum(r["measured"] for r in rows),
+        "world": world if site_m is None else f"{world} at ({site_m[0]:.1f}, {site_m[1]:.1f})", "manoeuvre": manoeuvre, "sweeps": len(rows), "measured": sum(r["measured"] for r in rows),
         "later_chains": sum(r["chain"] > 0 for r in rows),
         "walk_mean_m": float(walks.mean()), "walk_final_m": float(walks[-1]),
         "lock_err_mean_m": float(errs.mean()) if errs.size else None,
@@ -159,12 +163,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="final: straight down from 10 m; final_transit: 5 m over, then down")
     ap.add_argument("--cache", default=None, help="folder for rendered flights (npz)")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--prior-lag-ms", type=float, default=0.0, help="the autopilot's pose this late to the LIO")
+    ap.add_argument("--site", type=float, nargs=2, default=None, metavar=("X", "Y"),
+                    help="fly over this point of the world (map frame: from the start, its yaw) instead of the start")
     ap.add_argument("--settings", type=json.loads, default={},
                     help='LidarLockConfig fields as JSON, e.g. \'{"reanchor_s": 0}\'')
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     settings = LidarLockConfig(**args.settings)
-    results = [run_flight(w, args.seed, args.cache, settings, manoeuvre=m) for m in args.manoeuvres for w in args.worlds]
+    results = [run_flight(w, args.seed, args.cache, settings, manoeuvre=m, prior_lag_s=args.prior_lag_ms / 1e3,
+                          site_m=args.site) for m in args.manoeuvres for w in args.worlds]
     sys.stdout.write(markdown(results) + "\n")
     if args.json:
         with open(args.json, "w") as fh:

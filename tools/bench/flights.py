@@ -80,14 +80,16 @@ class FlightSpec:
 
     name: str
     world: str  # "default", "random:<seed>" or "flat"
-    manoeuvre: str  # descent | final | final_transit | approach | hover | yaw | aggressive | survey
+    manoeuvre: str  # descent | final | final_yaw | final_transit | approach | hover | yaw | aggressive | survey
     duration_s: float
     seed: int = 0
     world_size_m: float | None = None  # overrides the scenario's world size (small test worlds)
     n_columns: int | None = None  # overrides the LiDAR's columns (fast test sweeps)
+    site_m: tuple[float, float] | None = None  # flown over this point (map frame: from the start, its yaw)
 
     def key(self) -> str:
-        blob = json.dumps({**asdict(self), "v": CACHE_VERSION}, sort_keys=True).encode()
+        d = {k: v for k, v in asdict(self).items() if not (k == "site_m" and v is None)}  # older keys hold
+        blob = json.dumps({**d, "v": CACHE_VERSION}, sort_keys=True).encode()
         return f"{self.name}-{hashlib.sha1(blob).hexdigest()[:10]}"
 
 
@@ -178,6 +180,14 @@ def _manoeuvre(kind: str, duration_s: float) -> tuple[Callable, Callable, float]
             return np.stack([e * x, e * y, z], axis=1)
 
         return rel, zeros, h0
+    if kind == "final_yaw":  # as "final", turning 90 deg to the site's yaw in the descent's first 3 s
+        h0 = 10.0
+        rel_f, _, _ = _manoeuvre("final", duration_s)
+
+        def yaw(t):
+            return 0.5 * math.pi * _ramp(t, t0 + 4.0, t0 + 7.0)  # at most 66 deg/s (the simulator's 60)
+
+        return rel_f, yaw, h0
     if kind == "final_transit":  # FINAL onto a site 5 m off: 4 s of hover at 10 m, then over and down
         h0 = 10.0
 
@@ -308,6 +318,9 @@ class Flight:
 def build_trajectory(spec: FlightSpec, world: SimWorld, scn: Scenario) -> Trajectory:
     rel, yaw, h0 = _manoeuvre(spec.manoeuvre, spec.duration_s)
     x0, y0 = scn.start.x_m, scn.start.y_m
+    if spec.site_m is not None:
+        c, s_ = math.cos(math.radians(scn.start.yaw_deg)), math.sin(math.radians(scn.start.yaw_deg))
+        x0, y0 = x0 + c * spec.site_m[0] - s_ * spec.site_m[1], y0 + s_ * spec.site_m[0] + c * spec.site_m[1]
     if spec.manoeuvre == "survey":  # start in a corner so the legs cover new ground
         x0, y0 = x0 - 45.0, y0 - 85.0
     z0 = float(np.asarray(world.height_at(x0, y0)).reshape(-1)[0]) + h0

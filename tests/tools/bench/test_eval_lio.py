@@ -43,3 +43,28 @@ def test_eval_ours_on_short_hover(tmp_path, capsys):
     assert row["n_poses"] >= row["n_sweeps"] - 3, f"{row['n_poses']} poses of {row['n_sweeps']} sweeps"
     assert row["ate_m"] < 0.3, f"ATE {row['ate_m']:.3f} m on a 5 s hover"
     assert 0 < row["ms_median"] < 2000, f"median {row['ms_median']} ms per sweep"
+
+
+def test_a_flight_over_a_site_and_the_final_yaw_turn():
+    """FlightSpec.site_m moves the flight to that point (map frame, from the start along its
+    yaw); final_yaw turns 90 degrees early in the descent; a spec without site_m keeps its key."""
+    from tools.bench.flights import build_trajectory
+    from tools.sim.scenario import load_scenario
+    from tools.sim.world import SimWorld
+
+    scn = load_scenario("default").resolved()
+    world = SimWorld.from_scenario(scn)
+    base = dict(name="f", world="default", duration_s=26.0, seed=1)
+    t0 = build_trajectory(FlightSpec(**base, manoeuvre="final"), world, scn)
+    t1 = build_trajectory(FlightSpec(**base, manoeuvre="final_yaw", site_m=(-4.4, -18.6)), world, scn)
+    yaw0 = np.radians(scn.start.yaw_deg)
+    moved = np.array([np.cos(yaw0) * -4.4 - np.sin(yaw0) * -18.6, np.sin(yaw0) * -4.4 + np.cos(yaw0) * -18.6])
+    assert np.allclose(t1.origin_m[:2] - t0.origin_m[:2], moved)
+    ground = float(np.asarray(world.height_at(*t1.origin_m[:2])).reshape(-1)[0])
+    assert abs(t1.origin_m[2] - ground - 10.0) < 1e-9, "10 m over the site's own ground"
+    R = t1.rotation(np.array([0.5, 26.0]))
+    turned = np.degrees(np.arctan2(R[1, 1, 0], R[1, 0, 0]) - np.arctan2(R[0, 1, 0], R[0, 0, 0]))
+    assert abs(((turned + 180) % 360) - 180 - 90.0) < 1.0, turned
+    assert FlightSpec(**base, manoeuvre="final").key() != FlightSpec(**base, manoeuvre="final", site_m=(1.0, 0.0)).key()
+    # the key of a flight at the start is the one it had before site_m (the renders cached stay valid)
+    assert FlightSpec("final_default", "default", "final", 26.0, seed=11).key() == "final_default-fc361e1fb6"
