@@ -233,8 +233,9 @@ class MissionConfig:
     # off the truth in the last second with it against 14 cm without (tools/bench/
     # bench_lidar_lock.py). Off by default: in the 30-trial evaluation (session 20) the touchdown
     # was 0.126 m from the chosen site with it against 0.128 m without (nearer in 10, farther in
-    # 15): in the live system the lock drifts from the walk by up to 12 cm low down, which the
-    # bench at the same place does not (BENCHMARKS.md). CI flies it (tests/tools/test_closed_loop.py).
+    # 15): better in the random worlds, worse in the windy default world, where the lock drifts
+    # from the walk by up to 12 cm; the bench reproduces that once the vehicle leans against a
+    # wind (BENCHMARKS.md). CI flies it (tests/tools/test_closed_loop.py).
     lidar_lock: bool = False
     lidar_lock_max_std_m: float = 0.05
     lidar_lock_max_correction_m: float = 0.3  # the site's margin: more is an error, not the walk

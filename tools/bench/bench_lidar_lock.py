@@ -13,7 +13,9 @@ the site's frame with the lock taken as flight takes it (``LidarLockFollower``: 
 plus the offset held from FINAL's start plus the correction) and without it, over the descent
 and over its last second. ``--manoeuvres final_transit`` flies 5-8 m over at up to 1.5 m/s
 before coming down (the lock does not measure while crossing, and from over max_distance_m
-beside the reference it anchors a new chain). ``--settings JSON`` sets LidarLockConfig fields.
+beside the reference it anchors a new chain). ``--settings JSON`` sets LidarLockConfig fields;
+``--site X Y`` flies over that point, ``--prior-lag-ms`` gives the LIO the autopilot's pose late,
+``--wind-drag AX AY`` leans the vehicle against a wind (with gusts) on the same path.
 
     python -m tools.bench.bench_lidar_lock [--worlds default random:1 ...] [--manoeuvres final final_transit]
         [--cache DIR] [--json F] [--settings '{"max_distance_m": 7.0}']
@@ -53,10 +55,12 @@ WHITE_M = (0.02, 0.02, 0.04)
 
 def run_flight(world: str, seed: int = 11, cache: str | None = None,
                settings: LidarLockConfig | None = None, manoeuvre: str = "final", prior_lag_s: float = 0.0,
-               site_m: tuple[float, float] | None = None) -> dict:
+               site_m: tuple[float, float] | None = None, wind_drag_m_s2: tuple[float, float] | None = None) -> dict:
     """One flight: per-sweep lock fixes against the truth, and a summary."""
-    name = f"{manoeuvre}_{world.replace(':', '')}" + ("" if site_m is None else f"_at{site_m[0]:+.0f}{site_m[1]:+.0f}")
-    spec = FlightSpec(name, world, manoeuvre, 26.0, seed=seed, site_m=None if site_m is None else tuple(site_m))
+    name = (f"{manoeuvre}_{world.replace(':', '')}" + ("" if site_m is None else f"_at{site_m[0]:+.0f}{site_m[1]:+.0f}")
+            + ("" if wind_drag_m_s2 is None else "_wind"))
+    spec = FlightSpec(name, world, manoeuvre, 26.0, seed=seed, site_m=None if site_m is None else tuple(site_m),
+                      wind_drag_m_s2=None if wind_drag_m_s2 is None else tuple(wind_drag_m_s2))
     fl = load_or_render(spec, cache)
     p0, R0 = fl.initial_pose()
     # the mapping service's LIO settings (services/mapping/service.py LioSettings)
@@ -164,6 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache", default=None, help="folder for rendered flights (npz)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--prior-lag-ms", type=float, default=0.0, help="the autopilot's pose this late to the LIO")
+    ap.add_argument("--wind-drag", type=float, nargs=2, default=None, metavar=("AX", "AY"),
+                    help="a steady wind's drag (m/s^2) the vehicle leans against, with gusts")
     ap.add_argument("--site", type=float, nargs=2, default=None, metavar=("X", "Y"),
                     help="fly over this point of the world (map frame: from the start, its yaw) instead of the start")
     ap.add_argument("--settings", type=json.loads, default={},
@@ -172,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     settings = LidarLockConfig(**args.settings)
     results = [run_flight(w, args.seed, args.cache, settings, manoeuvre=m, prior_lag_s=args.prior_lag_ms / 1e3,
-                          site_m=args.site) for m in args.manoeuvres for w in args.worlds]
+                          site_m=args.site, wind_drag_m_s2=args.wind_drag) for m in args.manoeuvres for w in args.worlds]
     sys.stdout.write(markdown(results) + "\n")
     if args.json:
         with open(args.json, "w") as fh:

@@ -86,9 +86,13 @@ class FlightSpec:
     world_size_m: float | None = None  # overrides the scenario's world size (small test worlds)
     n_columns: int | None = None  # overrides the LiDAR's columns (fast test sweeps)
     site_m: tuple[float, float] | None = None  # flown over this point (map frame: from the start, its yaw)
+    # a steady wind's drag (m/s^2, map x/y) the vehicle leans against, with gusts of half of it
+    # (0.13 and 0.29 Hz): tilt without a change of path, as the closed loop's 2 m/s wind gives
+    wind_drag_m_s2: tuple[float, float] | None = None
 
     def key(self) -> str:
-        d = {k: v for k, v in asdict(self).items() if not (k == "site_m" and v is None)}  # older keys hold
+        d = {k: v for k, v in asdict(self).items()
+             if not (k in ("site_m", "wind_drag_m_s2") and v is None)}  # older flights' keys hold
         blob = json.dumps({**d, "v": CACHE_VERSION}, sort_keys=True).encode()
         return f"{self.name}-{hashlib.sha1(blob).hexdigest()[:10]}"
 
@@ -103,11 +107,13 @@ class Trajectory:
         rel_pos: Callable[[np.ndarray], np.ndarray],
         yaw: Callable[[np.ndarray], np.ndarray],
         yaw0_rad: float = 0.0,
+        drag: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         self.origin_m = np.asarray(origin_m, np.float64)
         self._rel_pos = rel_pos
         self._yaw = yaw
         self.yaw0_rad = float(yaw0_rad)
+        self._drag = drag  # (N,3) m/s^2 the wind's drag: the thrust leans against it, the path is the same
 
     def position(self, t_s: np.ndarray) -> np.ndarray:
         """(N,3) m, body origin in map at times t_s (N,) s."""
@@ -123,6 +129,8 @@ class Trajectory:
         """(N,3,3) R_map_body from differential flatness: body z along a + g, heading = yaw."""
         t = np.atleast_1d(np.asarray(t_s, np.float64))
         zb = self.accel(t) + np.array([0.0, 0.0, G_M_S2])
+        if self._drag is not None:
+            zb = zb - self._drag(t)
         zb /= np.linalg.norm(zb, axis=1, keepdims=True)
         psi = self.yaw0_rad + self._yaw(t)
         xc = np.stack([np.cos(psi), np.sin(psi), np.zeros_like(psi)], axis=1)
@@ -324,7 +332,15 @@ def build_trajectory(spec: FlightSpec, world: SimWorld, scn: Scenario) -> Trajec
     if spec.manoeuvre == "survey":  # start in a corner so the legs cover new ground
         x0, y0 = x0 - 45.0, y0 - 85.0
     z0 = float(np.asarray(world.height_at(x0, y0)).reshape(-1)[0]) + h0
-    return Trajectory(np.array([x0, y0, z0]), rel, yaw, math.radians(scn.start.yaw_deg))
+    drag = None
+    if spec.wind_drag_m_s2 is not None:
+        w = np.array([spec.wind_drag_m_s2[0], spec.wind_drag_m_s2[1], 0.0])
+
+        def drag(t: np.ndarray) -> np.ndarray:
+            g = 1.0 + 0.3 * np.sin(2 * math.pi * 0.13 * t) + 0.2 * np.sin(2 * math.pi * 0.29 * t + 1.0)
+            return g[:, None] * w
+
+    return Trajectory(np.array([x0, y0, z0]), rel, yaw, math.radians(scn.start.yaw_deg), drag)
 
 
 def render_flight(spec: FlightSpec, stream: bool = False) -> Flight:

@@ -47,7 +47,8 @@ def test_eval_ours_on_short_hover(tmp_path, capsys):
 
 def test_a_flight_over_a_site_and_the_final_yaw_turn():
     """FlightSpec.site_m moves the flight to that point (map frame, from the start along its
-    yaw); final_yaw turns 90 degrees early in the descent; a spec without site_m keeps its key."""
+    yaw); final_yaw turns 90 degrees early in the descent; wind_drag_m_s2 leans the vehicle; a
+    spec without them keeps its key."""
     from tools.bench.flights import build_trajectory
     from tools.sim.scenario import load_scenario
     from tools.sim.world import SimWorld
@@ -65,6 +66,13 @@ def test_a_flight_over_a_site_and_the_final_yaw_turn():
     R = t1.rotation(np.array([0.5, 26.0]))
     turned = np.degrees(np.arctan2(R[1, 1, 0], R[1, 0, 0]) - np.arctan2(R[0, 1, 0], R[0, 0, 0]))
     assert abs(((turned + 180) % 360) - 180 - 90.0) < 1.0, turned
+    # a wind's drag leans the vehicle against it on the same path (~5 deg for 0.9 m/s^2)
+    tw = build_trajectory(FlightSpec(**base, manoeuvre="final", wind_drag_m_s2=(0.8, -0.4)), world, scn)
+    tt = np.array([0.5, 12.0])
+    assert np.allclose(tw.position(tt), t0.position(tt))
+    tilt = np.degrees(np.arccos(tw.rotation(tt)[:, 2, 2]))
+    assert np.all((tilt > 3.0) & (tilt < 9.0)), tilt
+    assert np.degrees(np.arccos(t0.rotation(np.array([0.5]))[0, 2, 2])) < 0.5
     assert FlightSpec(**base, manoeuvre="final").key() != FlightSpec(**base, manoeuvre="final", site_m=(1.0, 0.0)).key()
     # the key of a flight at the start is the one it had before site_m (the renders cached stay valid)
     assert FlightSpec("final_default", "default", "final", 26.0, seed=11).key() == "final_default-fc361e1fb6"
