@@ -140,18 +140,28 @@ class LidarLock:
         """Keep (a random subset of) a sweep's points in the map frame, and where the vehicle was
         (map frame), for a later reference; not one taken while crossing faster than
         max_speed_m_s (smeared by the motion, as a sweep to measure would be)."""
-        pts = np.asarray(points_map, np.float32)
         pos = np.asarray(vehicle_xyz, np.float64).reshape(-1)
-        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0 or pos.shape != (3,) or not np.all(np.isfinite(pos)):
+        if pos.shape != (3,) or not np.all(np.isfinite(pos)):
             return
         if vehicle_velocity is not None and float(np.hypot(*np.asarray(vehicle_velocity, float)[:2])) > self.s.max_speed_m_s:
             self._trim(stamp_ns)
             return
+        pts = self._reference_points(points_map)
+        if pts is None:
+            return
+        self._recent.append((int(stamp_ns), pts, pos.copy()))
+        self._trim(stamp_ns)
+
+    def _reference_points(self, points_map: np.ndarray) -> np.ndarray | None:
+        """A sweep's finite points (float32), a random reference_points_per_sweep of them; None if none."""
+        pts = np.asarray(points_map, np.float32)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            return None
+        pts = pts[np.isfinite(pts).all(axis=1)]
         n = self.s.reference_points_per_sweep
         if pts.shape[0] > n:
             pts = pts[self._rng.choice(pts.shape[0], n, replace=False)]
-        self._recent.append((int(stamp_ns), pts, pos.copy()))
-        self._trim(stamp_ns)
+        return pts if pts.shape[0] else None
 
     def _trim(self, stamp_ns: int) -> None:
         while self._recent and self._recent[0][0] < stamp_ns - int(self.s.reference_s * 1e9):
@@ -278,13 +288,9 @@ class LidarLock:
         """Slow out of the reference's reach: after reanchor_s of such sweeps, a new chain of them."""
         if self.s.reanchor_s <= 0 or self._reanchoring:
             return
-        pts = np.asarray(points_map, np.float32)
-        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
+        pts = self._reference_points(points_map)
+        if pts is None:
             return
-        pts = pts[np.isfinite(pts).all(axis=1)]
-        n = self.s.reference_points_per_sweep
-        if pts.shape[0] > n:
-            pts = pts[self._rng.choice(pts.shape[0], n, replace=False)]
         self._gather.append((stamp_ns, pts, pos.copy()))
         if stamp_ns - self._gather[0][0] >= int(self.s.reanchor_s * 1e9):
             self._reanchoring = True

@@ -1955,8 +1955,12 @@ class LidarWalk(WalkingEstimate):
         pos = self.vehicle.pos + self.odom_offset + self.walk()
         if self.phase != M.FINAL or self.t_walk is None:
             return M.Odometry(self.t, pos, self.vehicle.yaw)
-        return M.Odometry(self.t, pos, self.vehicle.yaw, lock_offset=-self.walk()[:2] + self.lock_error,
-                          lock_std_m=self.lock_std)
+        return self.in_final(M.Odometry(self.t, pos, self.vehicle.yaw, lock_offset=-self.walk()[:2] + self.lock_error,
+                                        lock_std_m=self.lock_std), self.t - self.t_walk)
+
+    def in_final(self, o: M.Odometry, dt: float) -> M.Odometry:
+        """A FINAL odometry with its lock, ``dt`` s into the walk: the tests' own cases change it."""
+        return o
 
 
 @pytest.mark.parametrize("on", [True, False])
@@ -2014,9 +2018,8 @@ def test_a_lidar_lock_no_longer_measured_is_held_against_the_autopilot_not_the_l
             w = super().walk()
             return np.minimum(w, self.walk_m_s * self.T)
 
-        def odometry(self):
-            o = super().odometry()
-            if self.t_walk is None or self.t - self.t_walk < self.T:
+        def in_final(self, o, dt):
+            if dt < self.T:
                 return o
             return dataclasses.replace(o, position_map=o.position_map + [0.0, 0.3, 0.0], lock_offset=None, lock_std_m=None)
 
@@ -2036,11 +2039,7 @@ def test_a_later_lidar_lock_chain_carries_the_correction_held_onto_its_own_zero(
     # see (2 cm/s over the 2 s gap and some of the settling: 5 cm, and the 0.5 s smoothing's lag
     # on this steady walk, 1 cm when carried and 1 cm at the end: 7 cm), not the constant
     class Chained(LidarWalk):
-        def odometry(self):
-            o = super().odometry()
-            if o.lock_offset is None:
-                return o
-            dt = self.t - self.t_walk
+        def in_final(self, o, dt):
             if dt < 3.0:
                 return o
             if dt < 5.0:
@@ -2066,9 +2065,8 @@ def test_a_lidar_lock_of_a_few_sweeps_is_not_taken():
     # lidar_lock_settle_sweeps, so nothing is taken (one sweep's offset has a sample of the
     # estimate's 2 cm white noise in it, and it would be held to the ground)
     class Few(LidarWalk):
-        def odometry(self):
-            o = super().odometry()
-            if o.lock_offset is None or self.t - self.t_walk < 0.3:
+        def in_final(self, o, dt):
+            if dt < 0.3:
                 return o
             return dataclasses.replace(o, lock_offset=None, lock_std_m=None)
 
@@ -2111,11 +2109,8 @@ def test_a_lidar_lock_that_follows_the_lio_frame_moving_is_not_refused():
     # lock, measured on the LIO's sweeps, says so: what FINAL's position moves by is the walk
     # (zero here), not the lock's 0.35 m, so it is taken and the touchdown is on the site
     class Shifted(LidarWalk):
-        def odometry(self):
-            o = super().odometry()
-            if o.lock_offset is None:
-                return o
-            s = min(0.35, 0.05 * (self.t - self.t_walk))
+        def in_final(self, o, dt):
+            s = min(0.35, 0.05 * dt)
             return dataclasses.replace(o, position_map=o.position_map + [s, 0.0, 0.0],
                                        lock_offset=o.lock_offset - [s, 0.0])
 
