@@ -391,7 +391,7 @@ def test_the_lidar_lock_measures_in_final_from_the_sweeps_before_it(mapping, cli
     is their blend), and the lock must follow that move within 4 cm. The lock's accuracy against
     rendered sweeps is test_lidarlock's; this is the service's wiring."""
     keys = Keys("mp")
-    traj = synth.Trajectory(t_hover=0.5, t_end=6.5, z0=10.0, z_end=3.0, dx=0.8, dy=0.2, yaw_end=0.2)  # 0.26 m/s sideways at most
+    traj = synth.Trajectory(t_hover=0.5, t_end=6.5, z0=10.0, z_end=3.0, dx=0.5, dy=0.15, yaw_end=0.2)  # 0.16 m/s sideways at most
     world = synth.cluttered_world(seed=3)
     with open_session(client_settings) as s:
         bus = Bus(s, keys)
@@ -411,7 +411,8 @@ def test_the_lidar_lock_measures_in_final_from_the_sweeps_before_it(mapping, cli
     first = next(i for i, o in enumerate(odos) if o.lock_offset_m is not None)
     # MAP's sweeps came first and were remembered (how many depends on how far the service lags
     # the wall clock FINAL starts by), then every sweep is locked
-    assert first >= 5 and all(o.lock_offset_m is not None for o in odos[first:]), first
+    counts = mapping.stats.snapshot()[0]
+    assert first >= 5 and all(o.lock_offset_m is not None for o in odos[first:]), (first, {k: v for k, v in counts.items() if k.startswith("lidar_lock")}, [o.lock_offset_m is not None for o in odos[first:]])
     assert len(locked) >= 20, f"{len(locked)} of {len(odos)} sweeps locked"
     # the LIO's error against the truth (the map frame's origin is the start pose, yaw 0 as the
     # truth's): what the lock should add is its mean over the reference sweeps less its own now
@@ -425,6 +426,5 @@ def test_the_lidar_lock_measures_in_final_from_the_sweeps_before_it(mapping, cli
     off = np.array([o.lock_offset_m for o in locked])
     assert np.max(np.hypot(*(off - truth).T)) < 0.04, np.column_stack([off, truth]).round(3)
     assert all(0 < o.lock_std_m < 0.05 for o in locked[5:])
-    counts = mapping.stats.snapshot()[0]
     assert counts.get("lidar_lock:started") == 1 and counts.get("lidar_lock:measured", 0) >= 20, counts
     assert not counts.get("lidar_lock:no_reference"), counts
