@@ -67,7 +67,10 @@ def run_flight(world: str, seed: int = 11, cache: str | None = None,
     cfg = LioConfig(T_body_lidar=fl.T_body_lidar, initial_position_m=tuple(float(v) for v in p0),
                     initial_quat_xyzw=tuple(float(v) for v in rot_to_quat_xyzw(R0)), voxel_m=2.0,
                     plane_max_thickness_m=0.08, plane_min_spread_m=0.2,
-                    registration=RegistrationConfig(prior_axes="xy_yaw"))
+                    registration=RegistrationConfig(prior_axes="xy_yaw"),
+                    # as the service starts it (lio.use_autopilot_prior): the attitude of the prior at
+                    # the start, not the pose at t = 0 (a vehicle leaning in gusts has turned since)
+                    init_from_prior=True)
     pipe = LioPipeline(cfg)
     feed = _ImuFeeder(fl, pipe.add_imu)
     rng = np.random.default_rng(seed)

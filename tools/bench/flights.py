@@ -332,15 +332,21 @@ def build_trajectory(spec: FlightSpec, world: SimWorld, scn: Scenario) -> Trajec
     if spec.manoeuvre == "survey":  # start in a corner so the legs cover new ground
         x0, y0 = x0 - 45.0, y0 - 85.0
     z0 = float(np.asarray(world.height_at(x0, y0)).reshape(-1)[0]) + h0
-    drag = None
-    if spec.wind_drag_m_s2 is not None:
-        w = np.array([spec.wind_drag_m_s2[0], spec.wind_drag_m_s2[1], 0.0])
+    return Trajectory(np.array([x0, y0, z0]), rel, yaw, math.radians(scn.start.yaw_deg), _wind_drag(spec))
 
-        def drag(t: np.ndarray) -> np.ndarray:
-            g = 1.0 + 0.3 * np.sin(2 * math.pi * 0.13 * t) + 0.2 * np.sin(2 * math.pi * 0.29 * t + 1.0)
-            return g[:, None] * w
 
-    return Trajectory(np.array([x0, y0, z0]), rel, yaw, math.radians(scn.start.yaw_deg), drag)
+def _wind_drag(spec: FlightSpec) -> Callable[[np.ndarray], np.ndarray] | None:
+    """The flight's wind drag over time (m/s^2, map frame), None without wind: the steady drag
+    with gusts of half of it (0.13 and 0.29 Hz)."""
+    if spec.wind_drag_m_s2 is None:
+        return None
+    w = np.array([spec.wind_drag_m_s2[0], spec.wind_drag_m_s2[1], 0.0])
+
+    def drag(t: np.ndarray) -> np.ndarray:
+        g = 1.0 + 0.3 * np.sin(2 * math.pi * 0.13 * t) + 0.2 * np.sin(2 * math.pi * 0.29 * t + 1.0)
+        return g[:, None] * w
+
+    return drag
 
 
 def render_flight(spec: FlightSpec, stream: bool = False) -> Flight:
@@ -401,7 +407,9 @@ def load_or_render(spec: FlightSpec, cache_dir: Path | str | None) -> Flight:
         z = np.load(path)
         scn = make_scenario(spec.world, spec.world_size_m)
         rel, yaw, _ = _manoeuvre(spec.manoeuvre, spec.duration_s)
-        traj = Trajectory(z["origin_m"], rel, yaw, float(z["yaw0_rad"]))
+        # the truth's attitude leans with the wind as the rendered sensors did (session 20's wind
+        # figures came from cached flights whose truth did not: the LIO's prior was off by the lean)
+        traj = Trajectory(z["origin_m"], rel, yaw, float(z["yaw0_rad"]), _wind_drag(spec))
         fl = Flight(spec, traj, z["T_body_lidar"], z["sweep_stamp_ns"], z["sweep_start"], z["xyz_m"],
                     z["t_offset_ns"], z["ring"], z["imu_stamp_ns"], z["imu_gyro"], z["imu_accel"])
         fl.meta = {"n_points_mean": float(np.diff(fl.sweep_start).mean()), "cached": True,

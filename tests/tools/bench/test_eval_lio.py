@@ -5,7 +5,7 @@ import json
 import numpy as np
 
 from tools.bench import eval_lio
-from tools.bench.flights import FlightSpec, render_flight
+from tools.bench.flights import FlightSpec, load_or_render, render_flight
 
 SPEC = {"name": "smoke_hover", "world": "default", "manoeuvre": "hover", "duration_s": 5.0, "seed": 1,
         "world_size_m": 40.0}
@@ -76,3 +76,15 @@ def test_a_flight_over_a_site_and_the_final_yaw_turn():
     assert FlightSpec(**base, manoeuvre="final").key() != FlightSpec(**base, manoeuvre="final", site_m=(1.0, 0.0)).key()
     # the key of a flight at the start is the one it had before site_m (the renders cached stay valid)
     assert FlightSpec("final_default", "default", "final", 26.0, seed=11).key() == "final_default-fc361e1fb6"
+
+
+def test_a_cached_flight_has_the_truth_it_was_rendered_with(tmp_path):
+    """A flight read back from the cache gives the truth of its render, the wind's lean included
+    (the cache once rebuilt the trajectory without the drag: upright truth for leaning sensors)."""
+    spec = FlightSpec(**{**SPEC, "duration_s": 1.0}, wind_drag_m_s2=(1.6, -0.8))
+    rendered = load_or_render(spec, tmp_path)
+    cached = load_or_render(spec, tmp_path)
+    assert cached.meta.get("cached") and not rendered.meta.get("cached")
+    st = np.array([0, 300_000_000, 900_000_000])
+    assert np.allclose(cached.truth_T(st), rendered.truth_T(st), atol=1e-12)
+    assert np.degrees(np.arccos(cached.truth_T(st)[:, 2, 2])).min() > 5.0, "the lean of 1.8 m/s^2"
