@@ -110,8 +110,11 @@ class TrialResult:
     touchdown_tilt_deg: float | None
     touchdown_safe: bool | None
     touchdown_reason: str | None
-    dist_to_chosen_m: float | None  # touchdown to the chosen site where it truly is (LIO frame aligned at SELECT)
+    # touchdown to the ground the map chose (through the LIO's pose, attitude too, while it was chosen)
+    dist_to_chosen_m: float | None
     dist_to_chosen_nominal_m: float | None  # same with the LIO frame taken as the start pose (adds LIO drift)
+    # same through the LIO's position offset alone (sessions up to 20): blind to its tilt
+    dist_to_chosen_position_only_m: float | None
     lio_offset_at_select_m: list[float] | None  # truth minus LIO position while the site was chosen
     lio_offset_at_touchdown_m: list[float] | None  # same over the 3 s before touchdown (its change: LIO drift in FINAL)
     # the autopilot's position error (estimate - truth, world axes) at touchdown less the same
@@ -154,9 +157,12 @@ class _Watch:
         self.lock = threading.Lock()
         self.states: list[tuple[float, msg.FlightState]] = []
         self.truth: list[np.ndarray] = []
+        self.truth_q: list[np.ndarray] = []  # (x, y, z, w) body -> world
         self.truth_stamps: list[int] = []
         self.odometry: list[tuple[int, np.ndarray]] = []  # (stamp_ns, LIO position)
         self.telemetry: list[tuple[int, np.ndarray]] = []  # (stamp_ns, autopilot position, map frame)
+        self.odometry_q: list[np.ndarray] = []  # their attitudes (x, y, z, w), one per row of each
+        self.telemetry_q: list[np.ndarray] = []
         self.touchdowns: list[msg.SimTouchdown] = []
         self.sites: msg.LandingSites | None = None
         self.snapshot: msg.MapSnapshot | None = None
@@ -165,12 +171,42 @@ class _Watch:
 
     def add_truth(self, m: msg.SimTruth) -> None:
         self.truth.append(np.asarray(m.position_m, float))
+        self.truth_q.append(np.asarray(m.quat_xyzw, float))
         self.truth_stamps.append(int(m.stamp_ns))
+
+    def add_odometry(self, m: msg.Odometry) -> None:
+        self.odometry_q.append(np.asarray(m.quat_xyzw, float))
+        self.odometry.append((m.stamp_ns, np.asarray(m.position_m, float)))
+
+    def add_telemetry(self, m: msg.Telemetry) -> None:
+        self.telemetry_q.append(np.asarray(m.quat_xyzw, float))
+        self.telemetry.append((m.stamp_ns, np.asarray(m.position_m, float)))
 
     def lio_to_world_offset(self, t0_ns: int, t1_ns: int) -> np.ndarray | None:
         """Median (truth - LIO) position over the odometry stamped in [t0_ns, t1_ns]: where the
         LIO map frame sat in the world then (its rotation is held to the autopilot's)."""
         return self.truth_offset(self.odometry, t0_ns, t1_ns)
+
+    def site_in_world(self, site_map: np.ndarray, t0_ns: int, t1_ns: int) -> np.ndarray | None:
+        """Where the ground that the map put at ``site_map`` truly is: through the LIO's pose
+        error at each odometry stamped in [t0_ns, t1_ns] (truth pose times the inverse of the LIO
+        pose, so an attitude error moves it by its lever arm: a LIO tilted 0.7 deg puts ground
+        seen from 10 m 12 cm off, where the position's offset alone does not), the median."""
+        if not self.truth_stamps or not self.odometry_q:
+            return None
+        from scipy.spatial.transform import Rotation
+
+        ts, tp, tq = np.asarray(self.truth_stamps), np.asarray(self.truth), np.asarray(self.truth_q)
+        out = []
+        for (st, p), q in zip(list(self.odometry), list(self.odometry_q), strict=False):
+            if not t0_ns <= st <= t1_ns:
+                continue
+            i = int(np.clip(np.searchsorted(ts, st), 1, len(ts) - 1))
+            j = i if abs(ts[i] - st) < abs(ts[i - 1] - st) else i - 1
+            if abs(ts[j] - st) <= 100_000_000:
+                R = (Rotation.from_quat(tq[j]) * Rotation.from_quat(q).inv()).as_matrix()
+                out.append(tp[j] + R @ (np.asarray(site_map, float) - p))
+        return np.median(np.asarray(out), axis=0) if out else None
 
     def truth_offset(self, series, t0_ns: int, t1_ns: int) -> np.ndarray | None:
         """Median (truth - p) over the (stamp_ns, p) of `series` stamped in [t0_ns, t1_ns]."""
@@ -228,7 +264,8 @@ class _Intruder:
 
 def _save_trace(path: Path, w: _Watch) -> None:
     """The trial's time series (stamps ns; positions in the world for truth, the map frame for
-    LIO and the autopilot) and phase changes, for looking into a landing after the fact."""
+    LIO and the autopilot; attitudes as quaternions x, y, z, w in the same frames) and phase
+    changes, for looking into a landing after the fact."""
 
     def series(rows):
         rows = list(rows)
@@ -242,6 +279,9 @@ def _save_trace(path: Path, w: _Watch) -> None:
     keep = [i for i, (_, p) in enumerate(phases) if i == 0 or p != phases[i - 1][1]]
     np.savez_compressed(path, truth_t=np.asarray(w.truth_stamps, np.int64), truth_p=np.asarray(w.truth, float).reshape(-1, 3),
                         odo_t=odo_t, odo_p=odo_p, tel_t=tel_t, tel_p=tel_p,
+                        truth_q=np.asarray(w.truth_q, float).reshape(-1, 4),
+                        odo_q=np.asarray(w.odometry_q, float).reshape(-1, 4)[: odo_t.size],
+                        tel_q=np.asarray(w.telemetry_q, float).reshape(-1, 4)[: tel_t.size],
                         phase_t=np.array([phases[i][0] for i in keep], np.int64),
                         phase=np.array([phases[i][1] for i in keep]),
                         lock_t=np.array([t for t, _ in lock], np.int64),
@@ -340,10 +380,8 @@ def run_trial(out: str | Path, opts: TrialOptions) -> TrialResult:
         subs = [
             _sub(router, keys.topic(FLIGHT_STATE), msg.FlightState, lambda m: w.states.append((time.monotonic() - t0, m))),
             _sub(router, keys.topic(SIM_TRUTH), msg.SimTruth, w.add_truth),
-            _sub(router, keys.topic(MAPPING_ODOMETRY), msg.Odometry,
-                 lambda m: w.odometry.append((m.stamp_ns, np.asarray(m.position_m, float)))),
-            _sub(router, keys.topic(FLIGHT_TELEMETRY), msg.Telemetry,
-                 lambda m: w.telemetry.append((m.stamp_ns, np.asarray(m.position_m, float)))),
+            _sub(router, keys.topic(MAPPING_ODOMETRY), msg.Odometry, w.add_odometry),
+            _sub(router, keys.topic(FLIGHT_TELEMETRY), msg.Telemetry, w.add_telemetry),
             _sub(router, keys.topic(SIM_TOUCHDOWN), msg.SimTouchdown, w.touchdowns.append),
             _sub(router, keys.topic(MAPPING_SITES), msg.LandingSites, lambda m: setattr(w, "sites", m)),
             _sub(router, keys.topic(MAPPING_MAP), msg.MapSnapshot, lambda m: setattr(w, "snapshot", m)),
@@ -472,12 +510,18 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
         return np.array([scn.start.x_m + c * p[0] - sn * p[1], scn.start.y_m + sn * p[0] + c * p[1], z0 + p[2]])
 
     chosen_nominal = to_world(target) if target is not None else None
-    # Where the chosen site truly is: the LIO map frame sat at (truth - LIO) in the world while
-    # the site was mapped and chosen (the 10 s before FINAL). The nominal frame (the start pose)
-    # is reported too; it adds the LIO drift accumulated since take-off, which the landing does
-    # not depend on (the site and the vehicle are both in the LIO frame).
+    # Where the chosen site truly is: the ground the map put there, seen through the LIO's pose
+    # (position and attitude) while the site was mapped and chosen (the 10 s before FINAL). Up to
+    # session 20 this took the position's offset alone (truth - LIO): a LIO tilted by 0.7 deg
+    # then moved the site 12 cm from the ground it was chosen on, seen from 10 m, and a landing
+    # on that ground read as 12 cm off (kept as dist_to_chosen_position_only_m). The nominal
+    # frame (the start pose) is reported too; it adds the LIO drift accumulated since take-off,
+    # which the landing does not depend on (the site and the vehicle are both in the LIO frame).
     offset = None if final_start_ns is None else w.lio_to_world_offset(final_start_ns - 10_000_000_000, final_start_ns)
-    chosen_w = target + offset if target is not None and offset is not None else chosen_nominal
+    chosen_pos_only = target + offset if target is not None and offset is not None else None
+    seen = None if final_start_ns is None or target is None else w.site_in_world(
+        target, final_start_ns - 10_000_000_000, final_start_ns)
+    chosen_w = seen if seen is not None else chosen_pos_only if chosen_pos_only is not None else chosen_nominal
     td = w.touchdowns[-1] if w.touchdowns else None
     off_td = None if td is None else w.lio_to_world_offset(td.stamp_ns - 3_000_000_000, td.stamp_ns)
     td_xy = np.asarray(td.position_m, float) if td is not None else None
@@ -518,6 +562,8 @@ def _result(out: Path, opts: TrialOptions, w: _Watch, outcome: str, final_phase,
         dist_to_chosen_m=None if td is None or chosen_w is None else float(np.hypot(*(td_xy[:2] - chosen_w[:2]))),
         dist_to_chosen_nominal_m=None if td is None or chosen_nominal is None else float(
             np.hypot(*(td_xy[:2] - chosen_nominal[:2]))),
+        dist_to_chosen_position_only_m=None if td is None or chosen_pos_only is None else float(
+            np.hypot(*(td_xy[:2] - chosen_pos_only[:2]))),
         lio_offset_at_select_m=None if offset is None else offset.round(3).tolist(),
         lio_offset_at_touchdown_m=None if off_td is None else off_td.round(3).tolist(),
         gnss_drift_m=None if drift is None else drift.round(3).tolist(), dist_to_chosen_less_gnss_drift_m=less_drift,
