@@ -98,6 +98,12 @@ class LioSettings(StrictModel):
     # over rolling grass while a site was mapped, and the touchdown missed it by 0.3-0.5 m
     # (tests/tools/test_closed_loop.py, trace.npz); see RegistrationConfig.prior_axes
     prior_axes: Literal["degenerate", "xy_yaw"] = "xy_yaw"
+    # start the LIO over (map cleared, attitude from the autopilot again) when flight's TAKEOFF
+    # ends. Sweeps taken from a few centimetres to a metre over the ground tilted the LIO by
+    # 0.2-0.7 deg in its first second of flight, and nothing undoes a tilt afterwards (the map
+    # is built in it, the IMU's accelerometer bias takes it up): ground seen from 10 m then lies
+    # 3-12 cm off where it is, and the site with it (closed loops default 111 and random 100)
+    restart_after_takeoff: bool = True
     imu_wait_s: float = Field(0.1, ge=0, le=1.0)  # how long a sweep waits for the IMU that covers it
 
 
@@ -396,6 +402,7 @@ class MappingService(Service):
         self._pending: msg.PointCloud | None = None
         self._last_imu_ns = -1
         self._wait_since: float | None = None
+        self._in_takeoff = False  # flight's TAKEOFF seen and not yet ended (LioSettings.restart_after_takeoff)
 
     def _lio_config(self) -> LioConfig:
         s = self.config.lio
@@ -427,8 +434,24 @@ class MappingService(Service):
                 log.info("map reset by %s (request %d)", c.operator, c.request_id)
                 self.reset_map()
 
-    def reset_map(self) -> None:
-        self.lio.reset(keep_state=True)
+    def _restart_after_takeoff(self) -> None:
+        """Once flight's TAKEOFF has ended, the LIO starts over from the autopilot's pose (see
+        LioSettings.restart_after_takeoff); the takeoff's map goes with it."""
+        phase = self._phase()
+        if phase == "TAKEOFF":
+            self._in_takeoff = True
+        elif phase is not None and self._in_takeoff:
+            self._in_takeoff = False
+            s = self.config.lio
+            if s.restart_after_takeoff and s.use_autopilot_prior and self.lio.initialized:
+                log.info("takeoff ended: LIO started over from the autopilot's pose")
+                self.reset_map(keep_state=False)
+                self.stats.count("lio_restarted_after_takeoff")
+
+    def reset_map(self, keep_state: bool = True) -> None:
+        """The map starts over; without ``keep_state`` the LIO's navigation state too (it then
+        starts from the autopilot's pose, lio.use_autopilot_prior)."""
+        self.lio.reset(keep_state=keep_state)
         self.semantic = SemanticVoxelMap(self.config.fusion.voxel_size_m, max_voxels=self.config.fusion.max_voxels)
         self._watch = None
         self._lingering = []
@@ -474,6 +497,7 @@ class MappingService(Service):
         return False
 
     def _process(self, sweep: msg.PointCloud) -> None:
+        self._restart_after_takeoff()
         res = self.lio.register_sweep(sweep.stamp_ns, sweep.xyz, sweep.t_offset_ns, sweep.ring)
         self._sync_lio_counters()
         if res is None:

@@ -270,6 +270,11 @@ class LioPipeline:
     def state(self) -> NavState | None:
         return None if self._state is None else self._state.copy()
 
+    @property
+    def initialized(self) -> bool:
+        """The navigation state is set (sweeps register)."""
+        return self._state is not None
+
     def reset(self, keep_state: bool = False) -> None:
         """Restart the map. With ``keep_state`` the navigation state (pose, velocity, biases) and IMU
         queue are kept, so it can be called in flight; otherwise the pipeline starts over and needs a
@@ -280,9 +285,13 @@ class LioPipeline:
         if not keep_state:
             self._imu.clear()
             self._reset_state()
+            # in flight: start again where the external pose says, not at the configured
+            # initial pose (which is the take-off's), so wait for one (init_from_prior)
+            self._restart_waits_for_prior = self.cfg.init_from_prior
 
     # --------------------------------------------------------------- internals
     def _reset_state(self) -> None:
+        self._restart_waits_for_prior = False
         self._state: NavState | None = None
         self._P = np.eye(15)
         self._last_sweep_ns: int | None = None
@@ -356,6 +365,11 @@ class LioPipeline:
         p0 = np.asarray(c.initial_position_m, np.float64)
         v0 = np.asarray(c.initial_velocity_m_s, np.float64)
         prior = self._current_prior(int(t[sel][-1])) if c.init_from_prior else None
+        if prior is None and self._restart_waits_for_prior:
+            self.stats["restart_waiting_for_prior"] += 1
+            self._imu.prune_before(int(t[-1]) - c.init_duration_ns)  # the window moves on with the IMU
+            return False
+        self._restart_waits_for_prior = False
         if prior is not None:
             R0, p0 = prior.R_map_body.copy(), prior.p_map_m.copy()
             v0 = self._prior_velocity(int(t[sel][-1]))

@@ -428,3 +428,34 @@ def test_the_lidar_lock_measures_in_final_from_the_sweeps_before_it(mapping, cli
     assert all(0 < o.lock_std_m < 0.05 for o in locked[5:])
     assert counts.get("lidar_lock:started") == 1 and counts.get("lidar_lock:measured", 0) >= 20, counts
     assert not counts.get("lidar_lock:no_reference"), counts
+
+
+def test_the_lio_starts_over_from_the_autopilot_when_the_takeoff_ends(mapping, client_settings):
+    """Flight in TAKEOFF for the first 2 s, then SEARCH, the autopilot's pose on flight/telemetry:
+    once, when TAKEOFF ends, the LIO starts over (map cleared, navigation state from the
+    autopilot's pose, see LioSettings.restart_after_takeoff) and goes on in the same frame;
+    SEARCH going on does not start it again."""
+    keys = Keys("mp")
+    traj = synth.Trajectory(t_hover=0.5, t_end=6.5, z0=10.0, z_end=6.0, dx=2.0, dy=0.5, yaw_end=0.3)
+    world = synth.cluttered_world(seed=3)
+    with open_session(client_settings) as s:
+        bus = Bus(s, keys)
+        odo = Fifo(1000)
+        bus.subscribe(MAPPING_ODOMETRY, odo.put)
+        t_search = time.monotonic() + 1.0 + 2.0  # publish_descent waits 1 s, then 10 sweeps/s
+
+        def phase():
+            return "TAKEOFF" if time.monotonic() < t_search else "SEARCH"
+
+        with _flight_states(bus, phase):
+            synth.publish_descent(bus, traj, world, K, PAVED, telemetry=True)
+            time.sleep(1.0)
+        odos = odo.drain()
+    counts = mapping.stats.snapshot()[0]
+    assert counts.get("lio_restarted_after_takeoff") == 1 and counts.get("map_resets") == 1, counts
+    assert counts.get("lio:initialised") == 2 and counts.get("lio:initialised_from_prior") == 2, counts
+    t = np.array([o.stamp_ns for o in odos]) / 1e9
+    assert (t < 2.3).sum() >= 10 and (t > 3.5).sum() >= 25, t.round(1)  # before and after it
+    _, p_true = traj.pose(t)
+    err = np.linalg.norm(np.array([o.position_m for o in odos]) - p_true, axis=1)
+    assert err.max() < 0.3, np.column_stack([t, err]).round(2)  # the same frame throughout

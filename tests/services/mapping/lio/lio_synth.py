@@ -280,19 +280,22 @@ class ConstantMotion(Trajectory):
 
 def publish_descent(bus, traj, world, K, label: int, corrupt_at: int | None = None, t0: float = 0.3,
                     t1: float = 7.0, label_below: tuple[float, int] | None = None,
-                    valid_depth_m: tuple[float, float] | None = (5.0, 60.0)) -> None:
+                    valid_depth_m: tuple[float, float] | None = (5.0, 60.0), telemetry: bool = False) -> None:
     """Publish a descent on a real bus in real time: IMU batches, 900-column sweeps and a constant
     `label` mask (320x240, intrinsics K) every 0.1 s of [t0, t1). At sweep `corrupt_at`, bad input
     mid-flight: 500 NaN points and an empty sweep before it. `label_below` (height m, label): the
     masks taken below that height (world z, ground at 0) say that label instead, as a segmentation
     model does out of its training range. `valid_depth_m`: what the masks say their model was
-    trained on (the shipped model's 5-60 m by default)."""
+    trained on (the shipped model's 5-60 m by default). `telemetry`: the autopilot's estimate
+    (the true pose) on flight/telemetry at each sweep's end too."""
     import time
 
     from shared_schema import messages as m
-    from shared_schema.keys import IMU, LIDAR_POINTS, VISION_MASK
+    from services.mapping.lio.geometry import rot_to_quat_xyzw
+    from shared_schema.keys import FLIGHT_TELEMETRY, IMU, LIDAR_POINTS, VISION_MASK
 
     pub_imu, pub_pts, pub_mask = bus.publisher(IMU), bus.publisher(LIDAR_POINTS), bus.publisher(VISION_MASK)
+    pub_tel = bus.publisher(FLIGHT_TELEMETRY)
     time.sleep(1.0)  # the subscriptions propagate
     st, gy, ac = imu_samples(traj, 0.0, t1 + 0.2)
     info = m.CameraInfo(320, 240, K, np.zeros(5))
@@ -304,6 +307,10 @@ def publish_descent(bus, traj, world, K, label: int, corrupt_at: int | None = No
         j = int(np.searchsorted(st, end_ns, side="right"))
         pub_imu.put(m.ImuBatch("imu", st[sent:j], gy[sent:j], ac[sent:j]))
         sent = j
+        if telemetry:
+            R, p = traj.pose(np.array(ts + 0.1))
+            pub_tel.put(m.Telemetry(end_ns, p, np.zeros(3), rot_to_quat_xyzw(R), True, True, "IN_AIR", "OFFBOARD",
+                                    None, float("nan"), float("nan"), float("nan")))
         img = mask
         if label_below is not None and traj.pose(np.array(ts + 0.1))[1][2] < label_below[0]:
             img = np.full_like(mask, label_below[1])

@@ -228,6 +228,34 @@ def test_a_restart_in_flight_starts_at_the_external_pose(from_prior):
         assert np.linalg.norm(d[0]) >= 5.0, "without the prior the restart starts a frame at the origin"
 
 
+def test_a_reset_of_the_state_in_flight_waits_for_the_external_pose():
+    # reset(keep_state=False) in flight (the mapping service after take-off): with init_from_prior
+    # the LIO does not start again at the configured initial pose (the take-off's) while no
+    # external pose has come; it starts at the first one, tilted as the vehicle is
+    from services.mapping.lio.registration import RegistrationConfig
+
+    traj = synth.Trajectory(t_hover=0.5, t_end=6.5, z0=10.0, z_end=4.0, dx=6.0, dy=2.0, yaw_end=0.8)
+    world = synth.cluttered_world(seed=1)
+
+    def prior(pipe, t_ns):
+        R, p = traj.pose(t_ns * 1e-9)
+        pipe.add_prior(t_ns, p, rot_to_quat_xyzw(R), np.diag([0.05**2] * 3 + [np.radians(2.0) ** 2] * 3))
+
+    pipe = LioPipeline(LioConfig(T_body_lidar=synth.T_BODY_LIDAR, init_from_prior=True,
+                                 registration=RegistrationConfig(prior_axes="xy_yaw")))
+    res, _ = synth.run_pipeline(pipe, world, traj, 1.0, 2.0, n_cols=400, prior_fn=prior, t_imu0=0.8)
+    assert res and pipe.initialized
+    pipe.reset(keep_state=False)
+    res, _ = synth.run_pipeline(pipe, world, traj, 2.0, 2.6, n_cols=400, t_imu0=1.95)
+    assert not res and not pipe.initialized and pipe.stats["restart_waiting_for_prior"] >= 3
+    res, truth = synth.run_pipeline(pipe, world, traj, 2.6, 3.6, n_cols=400, prior_fn=prior, t_imu0=2.61)
+    assert len(res) >= 6 and pipe.stats["initialised_from_prior"] == 2
+    d = np.array([r.T_map_body[:3, 3] for r in res]) - np.array(truth)[:, :3, 3]
+    assert np.max(np.linalg.norm(d, axis=1)) <= 0.35, d.round(2)
+    tilt = [np.degrees(np.linalg.norm(so3_log(r.T_map_body[:3, :3] @ T[:3, :3].T)[:2])) for r, T in zip(res, truth)]
+    assert max(tilt) < 1.0, np.round(tilt, 2)
+
+
 def test_the_external_pose_is_interpolated_to_the_sweep_time():
     # Telemetry arrives at its own rate (6-10 Hz) and sweeps are registered late, so the newest
     # pose may be 0.2 s after the sweep: 0.4 m at 2 m/s. The pose used is the one at the sweep's
