@@ -290,8 +290,8 @@ def publish_descent(bus, traj, world, K, label: int, corrupt_at: int | None = No
     (the true pose) on flight/telemetry at each sweep's end too."""
     import time
 
-    from shared_schema import messages as m
     from services.mapping.lio.geometry import rot_to_quat_xyzw
+    from shared_schema import messages as m
     from shared_schema.keys import FLIGHT_TELEMETRY, IMU, LIDAR_POINTS, VISION_MASK
 
     pub_imu, pub_pts, pub_mask = bus.publisher(IMU), bus.publisher(LIDAR_POINTS), bus.publisher(VISION_MASK)

@@ -252,7 +252,8 @@ def test_a_reset_of_the_state_in_flight_waits_for_the_external_pose():
     assert len(res) >= 6 and pipe.stats["initialised_from_prior"] == 2
     d = np.array([r.T_map_body[:3, 3] for r in res]) - np.array(truth)[:, :3, 3]
     assert np.max(np.linalg.norm(d, axis=1)) <= 0.35, d.round(2)
-    tilt = [np.degrees(np.linalg.norm(so3_log(r.T_map_body[:3, :3] @ T[:3, :3].T)[:2])) for r, T in zip(res, truth)]
+    tilt = [np.degrees(np.linalg.norm(so3_log(r.T_map_body[:3, :3] @ T[:3, :3].T)[:2]))
+            for r, T in zip(res, truth, strict=True)]
     assert max(tilt) < 1.0, np.round(tilt, 2)
 
 
