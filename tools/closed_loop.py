@@ -163,6 +163,7 @@ class _Watch:
         self.telemetry: list[tuple[int, np.ndarray]] = []  # (stamp_ns, autopilot position, map frame)
         self.odometry_q: list[np.ndarray] = []  # their attitudes (x, y, z, w), one per row of each
         self.telemetry_q: list[np.ndarray] = []
+        self.odometry_lock: list[tuple[float, float, int]] = []  # (lock offset x, y, chain), NaN and -1 where none
         self.touchdowns: list[msg.SimTouchdown] = []
         self.sites: msg.LandingSites | None = None
         self.snapshot: msg.MapSnapshot | None = None
@@ -176,6 +177,8 @@ class _Watch:
 
     def add_odometry(self, m: msg.Odometry) -> None:
         self.odometry_q.append(np.asarray(m.quat_xyzw, float))
+        off = getattr(m, "lock_offset_m", None)  # the LiDAR lock's, on the sweeps that measured it
+        self.odometry_lock.append((np.nan, np.nan, -1) if off is None else (float(off[0]), float(off[1]), int(m.lock_chain or 0)))
         self.odometry.append((m.stamp_ns, np.asarray(m.position_m, float)))
 
     def add_telemetry(self, m: msg.Telemetry) -> None:
@@ -264,7 +267,8 @@ class _Intruder:
 
 def _save_trace(path: Path, w: _Watch) -> None:
     """The trial's time series (stamps ns; positions in the world for truth, the map frame for
-    LIO and the autopilot; attitudes as quaternions x, y, z, w in the same frames) and phase
+    LIO and the autopilot; attitudes as quaternions x, y, z, w in the same frames; the LiDAR
+    lock's offset and chain on the odometry that measured it, NaN and -1 elsewhere) and phase
     changes, for looking into a landing after the fact."""
 
     def series(rows):
@@ -282,6 +286,7 @@ def _save_trace(path: Path, w: _Watch) -> None:
                         truth_q=np.asarray(w.truth_q, float).reshape(-1, 4),
                         odo_q=np.asarray(w.odometry_q, float).reshape(-1, 4)[: odo_t.size],
                         tel_q=np.asarray(w.telemetry_q, float).reshape(-1, 4)[: tel_t.size],
+                        odo_lock=np.asarray(w.odometry_lock, float).reshape(-1, 3)[: odo_t.size],
                         phase_t=np.array([phases[i][0] for i in keep], np.int64),
                         phase=np.array([phases[i][1] for i in keep]),
                         lock_t=np.array([t for t, _ in lock], np.int64),
