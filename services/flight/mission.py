@@ -231,12 +231,14 @@ class MissionConfig:
     # lidar_lock_max_correction_m is refused for the rest of this FINAL. It comes before the
     # ground lock when both are on. On rendered FINAL descents flight's position was 3.3-5.1 cm
     # off the truth in the last second with it against 14 cm without (tools/bench/
-    # bench_lidar_lock.py). Off by default: in the 30-trial evaluation (session 20) the touchdown
-    # was 0.126 m from the chosen site with it against 0.128 m without (nearer in 10, farther in
-    # 15): better in the random worlds, worse in the windy default world, where the lock drifts
-    # from the walk by up to 12 cm; the bench reproduces that once the vehicle leans against a
-    # wind (BENCHMARKS.md). CI flies it (tests/tools/test_closed_loop.py).
-    lidar_lock: bool = False
+    # bench_lidar_lock.py). On by default since session 21's 30-trial evaluation: 0.101 m from
+    # the chosen site with it against 0.121 m without (paired: each touchdown moved back by its
+    # last correction; nearer in 18 of the 26 landings that used it, 30 of 30 on safe ground),
+    # once the LIO no longer kept the tilt the takeoff gave it (mapping lio.restart_after_takeoff:
+    # a tilted LIO puts ground seen from 10 m centimetres off, and the lock, seeing the site from
+    # 1 m, moved the vehicle by the difference). In session 20, without that, 0.126 vs 0.128 m.
+    # CI flies it (tests/tools/test_closed_loop.py).
+    lidar_lock: bool = True
     lidar_lock_max_std_m: float = 0.05
     lidar_lock_max_correction_m: float = 0.3  # the site's margin: more is an error, not the walk
     # the correction is smoothed over this long (s; 0: not): the offset against the autopilot's

@@ -1977,7 +1977,7 @@ def test_the_lidar_lock_takes_the_walk_out_of_the_touchdown(on):
     else:
         assert off > 0.6 * walked, f"{off:.3f} m off without the lock: the walk should show"
         assert not r.mission.lidar_lock_counts
-        assert not M.MissionConfig().lidar_lock, "off by default (BENCHMARKS.md, session 19)"
+        assert M.MissionConfig().lidar_lock, "on by default (BENCHMARKS.md, session 21)"
 
 
 def test_an_unsure_lidar_lock_is_held_not_taken_and_a_large_one_refused():
