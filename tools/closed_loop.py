@@ -202,11 +202,8 @@ class _Watch:
         ts, tp, tq = np.asarray(self.truth_stamps), np.asarray(self.truth), np.asarray(self.truth_q)
         out = []
         for (st, p), q in zip(list(self.odometry), list(self.odometry_q), strict=False):
-            if not t0_ns <= st <= t1_ns:
-                continue
-            i = int(np.clip(np.searchsorted(ts, st), 1, len(ts) - 1))
-            j = i if abs(ts[i] - st) < abs(ts[i - 1] - st) else i - 1
-            if abs(ts[j] - st) <= 100_000_000:
+            j = _nearest(ts, st) if t0_ns <= st <= t1_ns else None
+            if j is not None:
                 R = (Rotation.from_quat(tq[j]) * Rotation.from_quat(q).inv()).as_matrix()
                 out.append(tp[j] + R @ (np.asarray(site_map, float) - p))
         return np.median(np.asarray(out), axis=0) if out else None
@@ -219,12 +216,19 @@ class _Watch:
         tp = np.asarray(self.truth)
         d = []
         for st, p in list(series):
-            if t0_ns <= st <= t1_ns:
-                i = int(np.clip(np.searchsorted(ts, st), 1, len(ts) - 1))
-                j = i if abs(ts[i] - st) < abs(ts[i - 1] - st) else i - 1
-                if abs(ts[j] - st) <= 100_000_000:
-                    d.append(tp[j] - p)
+            j = _nearest(ts, st) if t0_ns <= st <= t1_ns else None
+            if j is not None:
+                d.append(tp[j] - p)
         return np.median(np.asarray(d), axis=0) if d else None
+
+
+def _nearest(stamps: np.ndarray, st: int, within_ns: int = 100_000_000) -> int | None:
+    """Index of the stamp nearest ``st`` in the sorted ``stamps``, None when none is within ``within_ns``."""
+    if stamps.size == 0:
+        return None
+    i = int(np.clip(np.searchsorted(stamps, st), 1, max(len(stamps) - 1, 1)))  # the one after, or the last
+    j = i if i < len(stamps) and abs(stamps[i] - st) < abs(stamps[i - 1] - st) else i - 1
+    return j if abs(int(stamps[j]) - st) <= within_ns else None
 
 
 INTRUSION_RADIUS_M = 2.0  # the intruder "entered the site" within this of its centre (the mission's clear radius)
