@@ -44,6 +44,7 @@ from shared_schema.keys import (
     VISION_CANDIDATES,
     VISION_TRACK,
 )
+from shared_schema.rotation import quat_xyzw_to_rot
 
 log = logging.getLogger(__name__)
 
@@ -197,14 +198,12 @@ class _Watch:
         seen from 10 m 12 cm off, where the position's offset alone does not), the median."""
         if not self.truth_stamps or not self.odometry_q:
             return None
-        from scipy.spatial.transform import Rotation
-
         ts, tp, tq = np.asarray(self.truth_stamps), np.asarray(self.truth), np.asarray(self.truth_q)
         out = []
         for (st, p), q in zip(list(self.odometry), list(self.odometry_q), strict=False):
             j = _nearest(ts, st) if t0_ns <= st <= t1_ns else None
             if j is not None:
-                R = (Rotation.from_quat(tq[j]) * Rotation.from_quat(q).inv()).as_matrix()
+                R = quat_xyzw_to_rot(tq[j]) @ quat_xyzw_to_rot(q).T  # truth times the LIO's inverse
                 out.append(tp[j] + R @ (np.asarray(site_map, float) - p))
         return np.median(np.asarray(out), axis=0) if out else None
 
