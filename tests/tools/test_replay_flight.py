@@ -3,10 +3,11 @@ choice (issue 9).
 
 A closed loop on the CI world (simulator, vision, mapping, flight as real processes; the shipped
 models on onnxruntime; MAVSDK against the simulated vehicle) records the bus to MCAP while it
-flies. Then only what the vehicle's sensors and autopilot gave (`sensors/**` and
-`flight/telemetry`) is replayed at the recorded rate, up to the moment the mission chose its site
-(the first FlightState in FINAL), into a fresh vision service and a fresh mapping service on
-another router. The replayed system must choose the same class of ground, and the live mission's
+flies. Then what the vehicle's sensors and autopilot gave (`sensors/**` and `flight/telemetry`)
+and flight's phases (`flight/state`: mapping starts its LIO over when the takeoff ends, as the
+live one did) are replayed at the recorded rate, up to the moment the mission chose its site (the
+first FlightState in FINAL, itself not replayed), into a fresh vision service and a fresh mapping
+service on another router. The replayed system must choose the same class of ground, and the live mission's
 site, re-tested by name in the replayed map (as flight re-tests the site it lands on), must pass
 there and be as smooth, as level and as stable as the best site the replayed mapping lists, within
 a fifth of each limit: over a flat pad many sites tie near the terms' floors, so "the same site" is
@@ -34,7 +35,7 @@ from tools.record import read_messages, replay, resolve_keys
 
 CI_MISSION = {"takeoff_alt_m": 4.0, "search_alt_m": 15.0, "map_alt_m": 8.0, "map_min_alt_m": 6.0,
               "search_extent_m": 30.0, "search_leg_m": 12.0}
-REPLAYED = ["sensors/**", "flight/telemetry"]
+REPLAYED = ["sensors/**", "flight/telemetry", "flight/state"]
 
 
 def _start(svc):
@@ -53,26 +54,32 @@ def _stop(svc, t) -> None:
 def test_replayed_sensors_through_vision_and_mapping_choose_the_flights_site(tmp_path, client_settings):
     out = tmp_path / "trial"
     res = run_trial(out, TrialOptions(scenario="ci_pad", timeout_s=300, mission=CI_MISSION, print_phases=False,
-                                      record=[*REPLAYED, "flight/state"]))
+                                      record=REPLAYED))
     assert res.outcome == "landed", f"the recorded flight did not land: {res.summary()}"
     keys = Keys("uav1")
     rec = out / "flight.mcap"
     # one pass over the recording: the replayed keys' log times and the FINAL FlightStates
     state_key = keys.topic(FLIGHT_STATE)
     replayed = resolve_keys(REPLAYED, "uav1")
-    times, finals, per_key, imu_samples = [], [], {}, []
-    for r in read_messages(rec, [*replayed, state_key]):
-        if r.key != state_key:
-            times.append(r.log_time_ns)
-            per_key.setdefault(r.key, []).append(r.log_time_ns)
-            if r.key == keys.topic(IMU):
-                imu_samples.append((r.log_time_ns, decode_as(m.ImuBatch, r.data).stamp_ns.shape[0]))
-        elif (msg := decode_as(m.FlightState, r.data)).phase == "FINAL" and msg.target_m is not None:
-            finals.append((r.log_time_ns, msg))
+    times, finals, per_key, imu_samples, phases = [], [], {}, [], set()
+    for r in read_messages(rec, replayed):
+        times.append(r.log_time_ns)
+        per_key.setdefault(r.key, []).append(r.log_time_ns)
+        if r.key == keys.topic(IMU):
+            imu_samples.append((r.log_time_ns, decode_as(m.ImuBatch, r.data).stamp_ns.shape[0]))
+        elif r.key == state_key:
+            msg = decode_as(m.FlightState, r.data)
+            if msg.phase == "FINAL" and msg.target_m is not None:
+                finals.append((r.log_time_ns, msg))
+            elif not finals:
+                phases.add(msg.phase)
     assert finals, "the recording holds no FINAL FlightState with a target"
     assert times, "the recording holds no sensor message"
+    # the replay ends before the first FINAL state (the site chosen; FINAL would start the lock)
     chosen_log_ns, chosen = finals[0]
+    chosen_log_ns -= 1
     until_s = (chosen_log_ns - times[0]) / 1e9
+    assert "TAKEOFF" in phases, f"no TAKEOFF before FINAL in the recording: {phases}"
     assert until_s > 10, f"the site was chosen {until_s:.1f} s into the recording"
 
     zenoh = {"zenoh": client_settings.model_dump(mode="json")}
@@ -87,6 +94,11 @@ def test_replayed_sensors_through_vision_and_mapping_choose_the_flights_site(tmp
         time.sleep(2.0)  # the last sweeps and masks fused, a site search published
         _stop(vision, tv)
         _stop(mapping, tm)
+    # the replayed mapping started its LIO over when the takeoff ended, as the live one did: the
+    # two maps share the autopilot's frame at that moment (without it the replayed map kept the
+    # takeoff's tilt and its origin from seconds earlier, and a site smooth in the live map read
+    # 17 mm rough in it: CI, stop 27)
+    assert mapping.stats.snapshot()[0].get("lio_restarted_after_takeoff") == 1, mapping.stats.snapshot()
     got = [ls for ls in sites.drain() if ls.sites]
     sent = sum(1 for t in times if t <= chosen_log_ns)
     assert stats.messages == sent, (stats, sent)
