@@ -93,6 +93,13 @@ class LioSettings(StrictModel):
     prior_position_std_m: float = Field(0.05, gt=0)
     prior_height_std_m: float = Field(0.2, gt=0)  # used where the LiDAR does not hold z
     prior_attitude_std_deg: float = Field(2.0, gt=0)
+    # the autopilot's roll and pitch hold the LIO's on every sweep with this sigma (0: not; see
+    # RegistrationConfig.prior_tilt_std_rad): the LiDAR sees the tilt only against a map built in
+    # it, and near the ground (short lever arms) and just after a start the accelerometer's bias
+    # tilts the filter by bias / g (closed loop default 123: 0.55 deg from the takeoff to the
+    # touchdown, the ground seen from 10 m 9.6 cm off; 0.16 deg with 0.3 here, 0.01-0.03 with
+    # 0.1). The autopilot's attitude is better than that: PX4 estimates the bias with GNSS
+    prior_tilt_std_deg: float = Field(0.1, ge=0)
     # which axes the prior holds: "xy_yaw" always (the LiDAR keeps z, roll, pitch), or only the
     # "degenerate" ones. Degenerate-only let the LIO frame wander 0.6-2 m from the autopilot's
     # over rolling grass while a site was mapped, and the touchdown missed it by 0.3-0.5 m
@@ -411,7 +418,8 @@ class MappingService(Service):
                          map_radius_m=s.map_radius_m, max_features=s.max_features, max_range_m=s.max_range_m,
                          min_range_m=s.min_range_m, plane_max_thickness_m=s.plane_max_thickness_m,
                          plane_min_spread_m=s.plane_min_spread_m,
-                         registration=RegistrationConfig(prior_axes=s.prior_axes),
+                         registration=RegistrationConfig(prior_axes=s.prior_axes,
+                                                         prior_tilt_std_rad=math.radians(s.prior_tilt_std_deg)),
                          init_from_prior=s.use_autopilot_prior)
 
     # ---- inputs -----------------------------------------------------------------------------

@@ -54,10 +54,19 @@ class RegistrationConfig:
     # autopilot's in a climb and 0.6 m while a site was mapped (closed-loop trace), and the
     # landing missed the mapped site by as much.
     prior_axes: str = "degenerate"
+    # where an external pose is given, its roll and pitch (the gravity direction) hold the state's
+    # with this standard deviation (rad) on every update, whatever the LiDAR sees (0: not). The
+    # LiDAR sees roll and pitch only against the map, and a map built in a tilted frame keeps the
+    # tilt: the accelerometer's bias tilts a freshly started filter by bias / g, which the
+    # autopilot, estimating that bias with GNSS, does not (closed loop default 123: 0.55 deg from
+    # the restart after the takeoff to the touchdown, ground seen from 10 m 9.6 cm off)
+    prior_tilt_std_rad: float = 0.0
 
     def __post_init__(self) -> None:
         if self.prior_axes not in PRIOR_AXES:
             raise ValueError(f"RegistrationConfig.prior_axes: {self.prior_axes!r} not in {PRIOR_AXES}")
+        if not self.prior_tilt_std_rad >= 0:
+            raise ValueError(f"RegistrationConfig.prior_tilt_std_rad: must be >= 0, not {self.prior_tilt_std_rad}")
 
 
 PRIOR_AXES = ("degenerate", "xy_yaw")
@@ -189,13 +198,20 @@ def iterated_update(
         b = -(Pinv @ dx_tot)
         A[:6, :6] += H
         b[:6] -= g
-        if prior is not None and np.any(deg):
-            W = prior.information
-            Ws = S @ W @ S
-            Wp = Sinv @ (Qd_s @ Ws @ Qd_s) @ Sinv
+        tilt = prior is not None and cfg.prior_tilt_std_rad > 0
+        if prior is not None and (np.any(deg) or tilt):
             e = np.concatenate([so3_log(x.R_map_body @ prior.R_map_body.T), x.p_map_m - prior.p_map_m])
-            A[:6, :6] += Wp
-            b[:6] -= Wp @ e
+            W = prior.information.copy()
+            if tilt:  # roll and pitch held below, not twice
+                W[0:2, :] = 0.0
+                W[:, 0:2] = 0.0
+                A[0:2, 0:2] += np.eye(2) / cfg.prior_tilt_std_rad**2
+                b[0:2] -= e[0:2] / cfg.prior_tilt_std_rad**2
+            if np.any(deg):
+                Ws = S @ W @ S
+                Wp = Sinv @ (Qd_s @ Ws @ Qd_s) @ Sinv
+                A[:6, :6] += Wp
+                b[:6] -= Wp @ e
         dx = np.linalg.solve(A, b)
         x = x.boxplus(dx)
         if n_used < cfg.min_residuals and prior is None:
