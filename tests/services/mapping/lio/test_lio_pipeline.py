@@ -276,3 +276,33 @@ def test_the_external_pose_is_interpolated_to_the_sweep_time():
     # a gap wider than the age on one side: the near entry alone
     assert pipe.add_prior(1_700_000_000, [3.0, 0.0, 5.0], [0, 0, 0, 1], cov)
     np.testing.assert_allclose(pipe._current_prior(1_200_000_000).p_map_m, [0.3, -0.6, 5.0])
+
+
+@pytest.mark.parametrize("tilt_std_deg", [0.0, 0.1])
+def test_the_autopilot_attitude_holds_the_tilt_an_accelerometer_bias_gives(tilt_std_deg):
+    # a take-off from 0.3 m to 8 m over clutter with the accelerometer 0.14 m/s^2 off level (0.84
+    # deg of tilt if taken for gravity) and the autopilot's attitude right. The LiDAR sees roll and
+    # pitch only against the map, and the map is built in the filter's frame from its first sweep:
+    # without the autopilot's tilt (lio.prior_tilt_std_deg 0) the LIO stays ~0.9 deg off the whole
+    # climb, 14 cm for ground seen from 10 m; with it, well under that
+    from services.mapping.lio.registration import RegistrationConfig
+
+    traj = synth.Trajectory(t_hover=1.0, t_end=5.0, z0=0.3, z_end=8.0, dx=1.0, dy=0.5, yaw_end=0.2)
+    world = synth.cluttered_world(seed=1)
+
+    def prior(pipe, t_ns):
+        R, p = traj.pose(t_ns * 1e-9)
+        pipe.add_prior(t_ns, p, rot_to_quat_xyzw(R), np.diag([0.05**2] * 2 + [0.2**2] + [np.radians(2.0) ** 2] * 3))
+
+    reg = RegistrationConfig(prior_axes="xy_yaw", prior_tilt_std_rad=np.radians(tilt_std_deg))
+    pipe = LioPipeline(_config(traj, init_from_prior=True, registration=reg))
+    res, truth = synth.run_pipeline(pipe, world, traj, 0.5, 5.5, n_cols=400, prior_fn=prior,
+                                    imu_kwargs=dict(accel_bias=(0.12, -0.08, 0.03)))
+    assert len(res) >= 45 and pipe.stats["registration_rejected"] == 0
+    tilt = np.array([np.degrees(np.linalg.norm(so3_log(r.T_map_body[:3, :3] @ T[:3, :3].T)[:2]))
+                     for r, T in zip(res, truth, strict=True)])
+    late = tilt[len(tilt) // 2:]  # the climb's second half, 4-8 m up
+    if tilt_std_deg == 0:
+        assert np.min(late) >= 0.6, f"the bias did not tilt the LIO: {late.round(2)} deg (the test is void)"
+    else:
+        assert np.max(late) <= 0.35, f"LIO tilt {late.round(2)} deg with the autopilot's attitude held"
