@@ -245,6 +245,12 @@ class MissionConfig:
     # estimate carries its white noise (the simulator's GNSS 2 cm at 10 Hz)
     lidar_lock_smooth_s: float = 0.5
     lidar_lock_settle_sweeps: int = 8  # each chain taken from the mean of its first this many
+    # ... in a row that lie within this of each other (m, per axis; the later ones while they do
+    # not): a new chain's first offsets can be a transient, and its zero, held to the ground, then
+    # carries it (evaluation, no_safe_site 113: chain 1's first 8 offsets went -0.20 -> -0.10 m and
+    # on to 0.00 within the next 4; the zero from them put the touchdown 0.31 m off, 0.12 without
+    # the lock)
+    lidar_lock_settle_spread_m: float = 0.04
     site_match_radius_m: float = 1.0
     # no abort on a falling score: the score (eq. 5) is a product of three floored reciprocals
     # and on safe ground moves 2-3x as the map refines (closed loop: 3.8e5 -> 1.8e5 on a pad);
@@ -373,6 +379,8 @@ class MissionConfig:
             raise MissionConfigError("mission.map_min_alt_m: must not be above map_alt_m")
         if not self.descent_slow_height_m < self.descent_fast_height_m:
             raise MissionConfigError("mission.descent_slow_height_m: must be below descent_fast_height_m")
+        if not (self.lidar_lock_settle_spread_m > 0 and self.lidar_lock_settle_sweeps >= 0):
+            raise MissionConfigError("mission.lidar_lock_settle_spread_m: must be > 0 (and settle_sweeps >= 0)")
         if not 0 < self.select_equal_score_fraction <= 1:
             raise MissionConfigError("mission.select_equal_score_fraction: must be in (0, 1]")
         if not 0 < self.descent_slow_m_s <= self.descent_fast_m_s <= self.max_down_speed_m_s:
@@ -803,37 +811,42 @@ class LidarLockFollower:
     the correction flown (``corr``, None before one), held between measurements.
 
     Each chain of offsets (the first reference, then each one mapping anchors out of its reach)
-    is taken only after ``settle_sweeps`` of it, from their mean: one sweep's offset carries a
-    sample of the estimate's white noise (a closed-loop FINAL held one such for its whole
-    crossing). A later chain measures from a zero of its own, that mean, onto which the
+    is taken only after ``settle_sweeps`` of it in a row within ``settle_spread_m`` of each other,
+    from their mean: one sweep's offset carries a sample of the estimate's white noise (a
+    closed-loop FINAL held one such for its whole crossing), and a new chain's first ones can be
+    a transient. A later chain measures from a zero of its own, that mean, onto which the
     correction held is carried (the walk in between is not seen). What is taken is smoothed
     over ``smooth_s`` against the same noise. Pure; tools/bench/bench_lidar_lock.py flies it too."""
 
-    def __init__(self, settle_sweeps: int, smooth_s: float) -> None:
+    def __init__(self, settle_sweeps: int, smooth_s: float, settle_spread_m: float = math.inf) -> None:
         self.settle_sweeps, self.smooth_s = int(settle_sweeps), float(smooth_s)
+        self.settle_spread_m = float(settle_spread_m)
         self.reset()
 
     def reset(self) -> None:
         self.corr: np.ndarray | None = None
         self._t = 0.0
         self._chain: int | None = None
-        self._carry = self._zero = self._sum = np.zeros(2)
-        self._n = 0
+        self._carry = self._zero = np.zeros(2)
+        self._window: deque[np.ndarray] = deque(maxlen=max(self.settle_sweeps, 1))
+        self._settled = False
         self._fresh = False  # the next accepted is a chain's first: not smoothed from the value carried
 
     def propose(self, raw: np.ndarray, chain: int) -> np.ndarray | None:
         """The correction this offset asks for; None while its chain settles."""
         raw = np.asarray(raw, float)[:2]
         if chain != self._chain:
-            self._chain, self._sum, self._n = chain, np.zeros(2), 0
+            self._chain, self._settled = chain, False
+            self._window.clear()
             self._carry = self.corr.copy() if self.corr is not None else np.zeros(2)
-        if self._n < self.settle_sweeps or self._n == 0:
-            self._sum, self._n = self._sum + raw, self._n + 1
-            if self._n < self.settle_sweeps:
+        if not self._settled:
+            self._window.append(raw.copy())  # a chain's zero is the mean of one offset at least
+            w = np.asarray(self._window)
+            if len(w) < self._window.maxlen or float(np.max(np.ptp(w, axis=0))) > self.settle_spread_m:
                 return None
-            mean = self._sum / self._n
+            mean = w.mean(axis=0)
             self._zero = np.zeros(2) if chain == 0 else mean
-            self._fresh = True
+            self._settled = self._fresh = True
             raw = mean  # the chain's first value: its mean, not the last sweep's
         return self._carry + raw - self._zero
 
@@ -923,7 +936,8 @@ class Mission:
         self._lock_jumps = 0
         self._lock_refused = False
         # the LiDAR lock's correction taken in this FINAL (see _on_lidar_lock)
-        self._lidar = LidarLockFollower(self.cfg.lidar_lock_settle_sweeps, self.cfg.lidar_lock_smooth_s)
+        self._lidar = LidarLockFollower(self.cfg.lidar_lock_settle_sweeps, self.cfg.lidar_lock_smooth_s,
+                                        self.cfg.lidar_lock_settle_spread_m)
         self._lidar_refused = False
         self.lidar_lock_counts: dict[str, int] = {}
         self.lock_counts: dict[str, int] = {}

@@ -77,7 +77,7 @@ def run_flight(world: str, seed: int = 11, cache: str | None = None,
     cov = np.diag([0.05 ** 2] * 2 + [0.2 ** 2] + [math.radians(2.0) ** 2] * 3)
     lock = LidarLock(settings, seed=seed)
     mc = MissionConfig()
-    follow = LidarLockFollower(mc.lidar_lock_settle_sweeps, mc.lidar_lock_smooth_s)
+    follow = LidarLockFollower(mc.lidar_lock_settle_sweeps, mc.lidar_lock_smooth_s, mc.lidar_lock_settle_spread_m)
     held = None  # flight's LIO-minus-autopilot offset held from FINAL's start
     walk = np.zeros(3)
     last_ns = None

@@ -2060,6 +2060,40 @@ def test_a_later_lidar_lock_chain_carries_the_correction_held_onto_its_own_zero(
     assert r.mission.lidar_lock_counts.get("settling", 0) == 2 * 7, r.mission.lidar_lock_counts
 
 
+@pytest.mark.parametrize("spread_m", [0.04, math.inf])
+def test_a_new_lidar_lock_chain_takes_its_zero_once_its_offsets_settle(spread_m):
+    # chain 1's first offsets are a transient (evaluation, no_safe_site 113: -0.20 -> -0.10 m over
+    # its first 8 sweeps, 0.00 after 4 more), then the walk since it, 1 mm per sweep. Its zero is
+    # taken from 8 offsets in a row within 4 cm of each other: the correction carried from chain
+    # 0 goes on with the walk. From the first 8 whatever they are (spread inf) the transient is
+    # held as if the vehicle had walked 0.15 m
+    f = M.LidarLockFollower(8, 0.0, spread_m)
+    carried = np.array([0.05, -0.03])
+    for _ in range(7):
+        assert f.propose(carried, 0) is None
+    c = f.propose(carried, 0)  # the 8th
+    np.testing.assert_allclose(c, carried)
+    f.accept(c, 0.0)
+    transient = [np.array([-0.20 + 0.1 * k / 7, 0.09 - 0.045 * k / 7]) for k in range(8)]
+    transient += [np.array([-0.1 + 0.025 * k, 0.045 - 0.011 * k]) for k in range(1, 5)]
+    walk = [np.array([0.001 * k, -0.001 * k]) for k in range(30)]
+    got = []
+    for t, raw in enumerate(transient + walk):
+        c = f.propose(raw, 1)
+        if c is not None:
+            f.accept(c, 0.1 * t)
+            got.append(c)
+    end = carried + walk[-1] - walk[0]
+    err = float(np.linalg.norm(f.corr - end))
+    if math.isfinite(spread_m):
+        assert 20 <= len(got) <= 30 and err < 0.01, (len(got), f.corr, end)  # not before the transient ends
+    else:
+        assert len(got) == 12 + 30 - 7 and err > 0.1, (len(got), f.corr, end)
+    # offsets that never settle are never taken
+    g = M.LidarLockFollower(8, 0.0, 0.04)
+    assert all(g.propose(np.array([0.06 * (k % 2), 0.0]), 0) is None for k in range(40))
+
+
 def test_a_lidar_lock_of_a_few_sweeps_is_not_taken():
     # mapping measured 3 sweeps as FINAL began (then the vehicle crossed out of reach): under
     # lidar_lock_settle_sweeps, so nothing is taken (one sweep's offset has a sample of the
