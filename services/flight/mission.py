@@ -245,8 +245,9 @@ class MissionConfig:
     # estimate carries its white noise (the simulator's GNSS 2 cm at 10 Hz)
     lidar_lock_smooth_s: float = 0.5
     lidar_lock_settle_sweeps: int = 8  # each chain taken from the mean of its first this many
-    # ... in a row that lie within this of each other (m, per axis; the later ones while they do
-    # not): a new chain's first offsets can be a transient, and its zero, held to the ground, then
+    # ... in a row whose offsets (mapping's, without the autopilot's white noise) lie within this
+    # of each other (m, per axis; the later ones while they do not): a new chain's first offsets
+    # can be a transient, and its zero, held to the ground, then
     # carries it (evaluation, no_safe_site 113: chain 1's first 8 offsets went -0.20 -> -0.10 m and
     # on to 0.00 within the next 4; the zero from them put the touchdown 0.31 m off, 0.12 without
     # the lock)
@@ -829,20 +830,26 @@ class LidarLockFollower:
         self._chain: int | None = None
         self._carry = self._zero = np.zeros(2)
         self._window: deque[np.ndarray] = deque(maxlen=max(self.settle_sweeps, 1))
+        self._seen: deque[np.ndarray] = deque(maxlen=max(self.settle_sweeps, 1))
         self._settled = False
         self._fresh = False  # the next accepted is a chain's first: not smoothed from the value carried
 
-    def propose(self, raw: np.ndarray, chain: int) -> np.ndarray | None:
-        """The correction this offset asks for; None while its chain settles."""
+    def propose(self, raw: np.ndarray, chain: int, lock_offset: np.ndarray | None = None) -> np.ndarray | None:
+        """The correction this offset asks for; None while its chain settles. ``lock_offset``:
+        mapping's offset itself, which the spread is judged on when given (``raw`` has the
+        autopilot's white noise in it, 2 cm a sample in the simulator, and 8 such spread ~6 cm)."""
         raw = np.asarray(raw, float)[:2]
+        seen = raw if lock_offset is None else np.asarray(lock_offset, float)[:2]
         if chain != self._chain:
             self._chain, self._settled = chain, False
             self._window.clear()
+            self._seen.clear()
             self._carry = self.corr.copy() if self.corr is not None else np.zeros(2)
         if not self._settled:
             self._window.append(raw.copy())  # a chain's zero is the mean of one offset at least
+            self._seen.append(seen.copy())
             w = np.asarray(self._window)
-            if len(w) < self._window.maxlen or float(np.max(np.ptp(w, axis=0))) > self.settle_spread_m:
+            if len(w) < self._window.maxlen or float(np.max(np.ptp(np.asarray(self._seen), axis=0))) > self.settle_spread_m:
                 return None
             mean = w.mean(axis=0)
             self._zero = np.zeros(2) if chain == 0 else mean
@@ -1301,7 +1308,7 @@ class Mission:
         live, held = self._lio_offset(), self._final_offset
         base = live if c.final_position == "lio" or held is None else held
         raw = off + (live[:2] - base[:2]) if live is not None and base is not None else off.copy()
-        corr = self._lidar.propose(raw, chain)
+        corr = self._lidar.propose(raw, chain, off)
         if corr is None:
             self._lidar_count("settling")
             return

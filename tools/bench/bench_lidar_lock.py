@@ -116,7 +116,7 @@ def run_flight(world: str, seed: int = 11, cache: str | None = None,
         live = res.T_map_body[:3, 3] - p
         held = live.copy() if held is None else held
         if fix.measured and fix.std_m <= mc.lidar_lock_max_std_m:
-            c = follow.propose(fix.offset_m + (live - held)[:2], fix.chain)
+            c = follow.propose(fix.offset_m + (live - held)[:2], fix.chain, fix.offset_m)
             if c is not None and float(np.hypot(*c)) <= mc.lidar_lock_max_correction_m:
                 follow.accept(c, t_s)
         flown = (p + held - T[:3, 3] - np.mean(ref_err, axis=0))[:2]

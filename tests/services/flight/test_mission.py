@@ -2066,7 +2066,9 @@ def test_a_new_lidar_lock_chain_takes_its_zero_once_its_offsets_settle(spread_m)
     # its first 8 sweeps, 0.00 after 4 more), then the walk since it, 1 mm per sweep. Its zero is
     # taken from 8 offsets in a row within 4 cm of each other: the correction carried from chain
     # 0 goes on with the walk. From the first 8 whatever they are (spread inf) the transient is
-    # held as if the vehicle had walked 0.15 m
+    # held as if the vehicle had walked 0.15 m. The spread is judged on mapping's offsets: what
+    # flight takes (raw) has the autopilot's 2 cm white noise in it
+    rng = np.random.default_rng(2)
     f = M.LidarLockFollower(8, 0.0, spread_m)
     carried = np.array([0.05, -0.03])
     for _ in range(7):
@@ -2078,20 +2080,21 @@ def test_a_new_lidar_lock_chain_takes_its_zero_once_its_offsets_settle(spread_m)
     transient += [np.array([-0.1 + 0.025 * k, 0.045 - 0.011 * k]) for k in range(1, 5)]
     walk = [np.array([0.001 * k, -0.001 * k]) for k in range(30)]
     got = []
-    for t, raw in enumerate(transient + walk):
-        c = f.propose(raw, 1)
+    for t, off in enumerate(transient + walk):
+        c = f.propose(off + rng.normal(0.0, 0.02, 2), 1, off)
         if c is not None:
             f.accept(c, 0.1 * t)
             got.append(c)
     end = carried + walk[-1] - walk[0]
-    err = float(np.linalg.norm(f.corr - end))
+    err = float(np.linalg.norm(np.mean(got[-5:], axis=0) - end))  # the noise of the last ones averaged
     if math.isfinite(spread_m):
-        assert 20 <= len(got) <= 30 and err < 0.01, (len(got), f.corr, end)  # not before the transient ends
+        assert 20 <= len(got) <= 30 and err < 0.025, (len(got), f.corr, end)  # not before the transient ends
     else:
         assert len(got) == 12 + 30 - 7 and err > 0.1, (len(got), f.corr, end)
-    # offsets that never settle are never taken
+    # offsets that never settle are never taken; without mapping's offsets the spread is the raw one's
     g = M.LidarLockFollower(8, 0.0, 0.04)
-    assert all(g.propose(np.array([0.06 * (k % 2), 0.0]), 0) is None for k in range(40))
+    assert all(g.propose(np.zeros(2), 0, np.array([0.06 * (k % 2), 0.0])) is None for k in range(40))
+    assert all(g.propose(np.array([0.06 * (k % 2), 0.0]), 1) is None for k in range(40))
 
 
 def test_a_lidar_lock_of_a_few_sweeps_is_not_taken():
