@@ -42,6 +42,7 @@ from services.mapping.lidarlock import LidarLock, LidarLockConfig  # noqa: E402
 from services.mapping.lio import LioConfig, LioPipeline  # noqa: E402
 from services.mapping.lio.geometry import rot_to_quat_xyzw  # noqa: E402
 from services.mapping.lio.registration import RegistrationConfig  # noqa: E402
+from services.mapping.service import LioSettings  # noqa: E402
 from tools.bench.eval_lio import IMU_LOOKAHEAD_NS, _ImuFeeder, _sweep_end  # noqa: E402
 from tools.bench.flights import STATIC_S, FlightSpec, load_or_render  # noqa: E402
 
@@ -67,7 +68,8 @@ def run_flight(world: str, seed: int = 11, cache: str | None = None,
     cfg = LioConfig(T_body_lidar=fl.T_body_lidar, initial_position_m=tuple(float(v) for v in p0),
                     initial_quat_xyzw=tuple(float(v) for v in rot_to_quat_xyzw(R0)), voxel_m=2.0,
                     plane_max_thickness_m=0.08, plane_min_spread_m=0.2,
-                    registration=RegistrationConfig(prior_axes="xy_yaw"),
+                    registration=RegistrationConfig(prior_axes="xy_yaw",
+                                                    prior_tilt_std_rad=math.radians(LioSettings().prior_tilt_std_deg)),
                     # as the service starts it (lio.use_autopilot_prior): the attitude of the prior at
                     # the start, not the pose at t = 0 (a vehicle leaning in gusts has turned since)
                     init_from_prior=True)
