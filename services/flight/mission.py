@@ -829,8 +829,8 @@ class LidarLockFollower:
         self._t = 0.0
         self._chain: int | None = None
         self._carry = self._zero = np.zeros(2)
-        self._window: deque[np.ndarray] = deque(maxlen=max(self.settle_sweeps, 1))
-        self._seen: deque[np.ndarray] = deque(maxlen=max(self.settle_sweeps, 1))
+        # a settling chain's last offsets: (what flight takes, mapping's own), at least one
+        self._window: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=max(self.settle_sweeps, 1))
         self._settled = False
         self._fresh = False  # the next accepted is a chain's first: not smoothed from the value carried
 
@@ -843,15 +843,15 @@ class LidarLockFollower:
         if chain != self._chain:
             self._chain, self._settled = chain, False
             self._window.clear()
-            self._seen.clear()
             self._carry = self.corr.copy() if self.corr is not None else np.zeros(2)
         if not self._settled:
-            self._window.append(raw.copy())  # a chain's zero is the mean of one offset at least
-            self._seen.append(seen.copy())
-            w = np.asarray(self._window)
-            if len(w) < self._window.maxlen or float(np.max(np.ptp(np.asarray(self._seen), axis=0))) > self.settle_spread_m:
+            self._window.append((raw.copy(), seen.copy()))
+            if len(self._window) < self._window.maxlen:
                 return None
-            mean = w.mean(axis=0)
+            w = np.asarray(self._window)  # (n, 2, 2)
+            if float(np.max(np.ptp(w[:, 1], axis=0))) > self.settle_spread_m:
+                return None
+            mean = w[:, 0].mean(axis=0)
             self._zero = np.zeros(2) if chain == 0 else mean
             self._settled = self._fresh = True
             raw = mean  # the chain's first value: its mean, not the last sweep's
