@@ -75,10 +75,14 @@ class TrackerSettings(StrictModel):
     intra_op_threads: int = Field(1, ge=0, le=64)
     # any other TrackerConfig field (lost_score, lost_frames, reacq_*...), checked at start.
     # lost_score: the shipped model's peak score is ~0.98 on the target and ~0.75 without it
-    # (validation pairs, model card), so a frame below 0.85 is not confident
-    options: dict[str, Any] = Field(default_factory=lambda: {"lost_score": 0.85})
-    # the class check (TrackerConfig.min_class_fraction) reads the labels of the frames that are
-    # segmented while tracking (segmentation.rate_hz_while_tracking, 2 Hz)
+    # (validation pairs, model card), so a frame below 0.85 is not confident.
+    # min_class_fraction: the class check (TrackerConfig.min_class_fraction) reads the labels of
+    # the frames that are segmented while tracking (segmentation.rate_hz_while_tracking, 2 Hz):
+    # the shipped tracker's score stays ~0.97 on grass after a pad has left the view, and the
+    # check is what makes it LOST then (tests/services/vision/test_shipped_tracker.py). On by
+    # default since session 23 (30-trial evaluation with it, BENCHMARKS.md); setting `options`
+    # replaces this whole table, so name both keys to keep both.
+    options: dict[str, Any] = Field(default_factory=lambda: {"lost_score": 0.85, "min_class_fraction": 0.25})
 
 
 class GroundLockConfig(StrictModel):
