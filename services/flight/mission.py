@@ -141,7 +141,7 @@ class MissionConfig:
     # chosen: on a flat pad many sites reach the score's floor-limited maximum, and the list's
     # first could be 20 m off, a FINAL of climb, transit and a 30 m descent (~45 s of autopilot
     # drift) where one below the vehicle needs 15 s. 1.0: the best score, nearest among exact ties.
-    # The score is a product of three small measured terms (sigma_z 3-6 mm, slope 0.4-0.7 deg,
+    # The score is a product of three small measured terms (sigma_z 3-7 mm, slope 0.4-0.7 deg,
     # tipping torque 0.01-0.07 N m on a flat pad), so one site's score swings 2-3x from one list
     # to the next: with 0.9 the pick among a pad's sites was the noise's, 4-9 m off (closed
     # loops, session 23), and the touchdown error grows with that crossing (the autopilot's walk

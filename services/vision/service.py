@@ -80,7 +80,8 @@ class TrackerSettings(StrictModel):
     # the frames that are segmented while tracking (segmentation.rate_hz_while_tracking, 2 Hz):
     # the shipped tracker's score stays ~0.97 on grass after a pad has left the view, and the
     # check is what makes it LOST then (tests/services/vision/test_shipped_tracker.py). On by
-    # default since session 23 (30-trial evaluation with it, BENCHMARKS.md); setting `options`
+    # default since session 23 (30-trial evaluation with it, BENCHMARKS.md: 30/30 safe; it flapped
+    # LOST/re-detected on rough paving, whose labels it reads as another class); setting `options`
     # replaces this whole table, so name both keys to keep both.
     options: dict[str, Any] = Field(default_factory=lambda: {"lost_score": 0.85, "min_class_fraction": 0.25})
 

@@ -56,11 +56,11 @@ def sequence():
 
 
 def _tracker() -> SiamTracker:
-    tc = TrackerSettings()
+    tc = TrackerSettings()  # the vision service's defaults, the class check with them
+    assert tc.options.get("min_class_fraction", 0) > 0, "the shipped settings have no class check"
     return SiamTracker.from_config(TrackerConfig.from_dict({"template_model": tc.template_model,
                                                             "search_model": tc.search_model,
-                                                            "intra_op_threads": 1, **tc.options,
-                                                            "min_class_fraction": 0.25}))
+                                                            "intra_op_threads": 1, **tc.options}))
 
 
 def _iou(a, b) -> float:
