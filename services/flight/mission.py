@@ -141,13 +141,11 @@ class MissionConfig:
     # chosen: on a flat pad many sites reach the score's floor-limited maximum, and the list's
     # first could be 20 m off, a FINAL of climb, transit and a 30 m descent (~45 s of autopilot
     # drift) where one below the vehicle needs 15 s. 1.0: the best score, nearest among exact ties.
-    # The score is a product of three small measured terms (sigma_z 3-7 mm, slope 0.4-0.7 deg,
-    # tipping torque 0.01-0.07 N m on a flat pad), so one site's score swings 2-3x from one list
-    # to the next: with 0.9 the pick among a pad's sites was the noise's, 4-9 m off (closed
-    # loops, session 23), and the touchdown error grows with that crossing (the autopilot's walk
-    # while crossing is what the LiDAR lock cannot see): 0.3 takes the nearest of them. Every
-    # listed site has passed every safety test; this only orders them.
-    select_equal_score_fraction: float = 0.3
+    # 0.3 was tried in session 23 (the score swings 2-3x between lists, so 0.9 picks among a
+    # pad's sites by noise, 4-9 m off): crossings halved but the touchdown did not measurably
+    # improve (-0.010 +- 0.007 m over 30 seeds), and the replay test found a site so chosen 17 mm
+    # rough in the replayed map; see BENCHMARKS.md, session 23.
+    select_equal_score_fraction: float = 0.9
     site_exclusion_radius_m: float = 2.0
     sites_max_age_s: float = 3.0
     # final

@@ -906,19 +906,18 @@ def test_select_without_approval_goes_final_on_best_site():
 
 
 def test_select_takes_the_nearest_of_the_sites_that_score_alike():
-    # a flat pad gives many sites at the score's ceiling, and the score swings 2-3x between
-    # lists: the nearest of those within select_equal_score_fraction (0.3) of the best is flown
-    # to, not the list's first; one under it is not
+    # a flat pad gives many sites at the score's ceiling: the nearest of those within
+    # select_equal_score_fraction of the best is flown to, not the list's first
     r = Scenario()
     r.extra_sites = [M.Site(r.site_lio() + np.array([25.0, 0.0, 0.0]), 100.0, 1.0),
-                     M.Site(r.site_lio() + np.array([1.0, 0.0, 0.0]), 35.0, 1.0),
-                     M.Site(r.site_lio() + np.array([0.5, 0.0, 0.0]), 20.0, 1.0)]
+                     M.Site(r.site_lio() + np.array([1.0, 0.0, 0.0]), 95.0, 1.0),
+                     M.Site(r.site_lio() + np.array([0.5, 0.0, 0.0]), 40.0, 1.0)]
     r.to_phase(M.SELECT)
     here = r.mission._odom.position_map.copy()
     r.to_phase(M.FINAL)
     chosen = r.mission._site.position
     alike = [s.position for s in r.extra_sites[:2]]
-    assert any(np.allclose(chosen, p) for p in alike), "a site scoring under 0.3 of the best was chosen"
+    assert any(np.allclose(chosen, p) for p in alike), "a site scoring under 0.9 of the best was chosen"
     d = [float(np.hypot(*(p[:2] - here[:2]))) for p in alike]
     assert np.allclose(chosen, alike[int(np.argmin(d))]), f"not the nearest of the alike sites ({d})"
     r2 = Scenario(M.MissionConfig(**FAST, select_equal_score_fraction=1.0))
@@ -1273,7 +1272,7 @@ def test_the_next_site_is_not_on_the_path_of_a_person_walking_through(track_s):
     # the one off the path, unless the heading is not used (hazard_track_window_s = 0).
     r = Scenario(M.MissionConfig(**FAST, hazard_memory_s=20.0, hazard_track_window_s=track_s))
     on_path = M.Site(r.site_lio() + np.array([0.0, 7.0, 0.0]), 8.0, 0.0)
-    off_path = M.Site(r.site_lio() + np.array([-7.0, 0.0, 0.0]), 2.0, 0.0)  # under 0.3 of the best
+    off_path = M.Site(r.site_lio() + np.array([-7.0, 0.0, 0.0]), 4.0, 0.0)
     r.extra_sites = [on_path, off_path]
     _in_final_low(r)
     site = r.site_lio()[:2]
