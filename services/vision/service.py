@@ -19,7 +19,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from services.runtime import Bus, Cached, Fifo, Service, ServiceConfig, StrictModel
 from services.runtime.calibration import load_calibration
@@ -67,23 +67,32 @@ class SegmentationConfig(StrictModel):
     candidates_history: int = Field(30, ge=1, le=1000)
 
 
+# The vision service's tracker settings over TrackerConfig's own defaults.
+# lost_score: the shipped model's peak score is ~0.98 on the target and ~0.75 without it
+# (validation pairs, model card), so a frame below 0.85 is not confident.
+# min_class_fraction: the class check (TrackerConfig.min_class_fraction) reads the labels of the
+# frames that are segmented while tracking (segmentation.rate_hz_while_tracking, 2 Hz): the
+# shipped tracker's score stays ~0.97 on grass after a pad has left the view, and the check is
+# what makes it LOST then (tests/services/vision/test_shipped_tracker.py). On by default since
+# session 23 (30-trial evaluation with it, BENCHMARKS.md: 30/30 safe; it flapped LOST/re-detected
+# on rough paving, whose labels it reads as another class); 0 turns it off.
+TRACKER_DEFAULTS: dict[str, Any] = {"lost_score": 0.85, "min_class_fraction": 0.25}
+
+
 class TrackerSettings(StrictModel):
     enabled: bool = True
     template_model: str = str(MODELS / "siammask_template.onnx")
     search_model: str = str(MODELS / "siammask_search.onnx")
     providers: list[str] = Field(default_factory=lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
     intra_op_threads: int = Field(1, ge=0, le=64)
-    # any other TrackerConfig field (lost_score, lost_frames, reacq_*...), checked at start.
-    # lost_score: the shipped model's peak score is ~0.98 on the target and ~0.75 without it
-    # (validation pairs, model card), so a frame below 0.85 is not confident.
-    # min_class_fraction: the class check (TrackerConfig.min_class_fraction) reads the labels of
-    # the frames that are segmented while tracking (segmentation.rate_hz_while_tracking, 2 Hz):
-    # the shipped tracker's score stays ~0.97 on grass after a pad has left the view, and the
-    # check is what makes it LOST then (tests/services/vision/test_shipped_tracker.py). On by
-    # default since session 23 (30-trial evaluation with it, BENCHMARKS.md: 30/30 safe; it flapped
-    # LOST/re-detected on rough paving, whose labels it reads as another class); setting `options`
-    # replaces this whole table, so name both keys to keep both.
-    options: dict[str, Any] = Field(default_factory=lambda: {"lost_score": 0.85, "min_class_fraction": 0.25})
+    # any other TrackerConfig field (lost_score, lost_frames, reacq_*...), checked at start; the
+    # keys given replace those of TRACKER_DEFAULTS, the others keep their defaults
+    options: dict[str, Any] = Field(default_factory=lambda: dict(TRACKER_DEFAULTS))
+
+    @field_validator("options")
+    @classmethod
+    def _over_defaults(cls, v: dict[str, Any]) -> dict[str, Any]:
+        return {**TRACKER_DEFAULTS, **v}
 
 
 class GroundLockConfig(StrictModel):

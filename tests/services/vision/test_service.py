@@ -128,7 +128,10 @@ def _tracking_vision(tmp_path, client_settings, vehicle_id):
     cfg = VisionConfig(vehicle_id=vehicle_id, zenoh=client_settings,
                        segmentation={"model": str(model), "intra_op_threads": 1, "min_area_px": 50,
                                      "rate_hz_while_tracking": 5.0},
-                       tracker={"options": {"backend": "correlation", "lost_frames": 3}}, preview={"rate_hz": 0.0})
+                       # the correlation backend's own score scale and no class check (the
+                       # service's defaults are tuned to the shipped SiamMask model)
+                       tracker={"options": {"backend": "correlation", "lost_frames": 3, "lost_score": 0.3,
+                                            "min_class_fraction": 0.0}}, preview={"rate_hz": 0.0})
     svc = VisionService(cfg)
     th = threading.Thread(target=svc.run, daemon=True)
     th.start()

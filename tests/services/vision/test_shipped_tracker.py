@@ -97,3 +97,10 @@ def test_shipped_tracker_follows_loses_and_reacquires_the_pad(sequence):
     after = [_iou(res[k].bbox_xywh, sequence[k][1]) for k in range(back[0], len(sequence))]
     assert all(res[k].state == TRACKING for k in range(back[0], len(sequence)))
     assert min(after) >= 0.5, f"IoU after re-acquisition: min {min(after):.2f}"
+
+
+def test_tracker_options_given_in_a_config_keep_the_other_defaults():
+    # a config that sets only lost_score must not turn the class check off with it
+    tc = TrackerSettings(options={"lost_score": 0.9})
+    assert tc.options == {"lost_score": 0.9, "min_class_fraction": 0.25}
+    assert TrackerSettings(options={"min_class_fraction": 0.0}).options["min_class_fraction"] == 0.0
